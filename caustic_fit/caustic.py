@@ -1,0 +1,196 @@
+"""Caustics: bounce tracing, the envelope of each bounce, what light draws, intensities.
+
+Rays are parametrised by theta1, the normal angle at the first wall hit. After k
+reflections a ray is the line X_k + lambda r_k (r_k unit, lambda a length), and the
+caustic of bounce k is the envelope of that family (ERRATA E1, E2, E5):
+
+    lambda_k = -det(dX_k/dtheta1, r_k) / det(dr_k/dtheta1, r_k),
+
+with both derivatives taken by forward-mode autodiff of the whole trace. Independently,
+the same point is the tangential focus of the reflected pencil (Coddington's equation),
+
+    1/s + 1/s' = 2 / (rho cos i),    s_{k+1} = L_k - s'_k,
+
+which needs no derivative of the trace at all. ``method`` picks one; the tests hold them
+to each other and to a brute-force envelope.
+
+A caustic point is *drawn* (light really lies on it) when the first hit is lit (the ray
+arrives at the wall from inside: n . d > 0, which for a lamp outside the wall selects the
+far crossing, the light having passed over the rim), it is finite, and it lies on the
+segment the ray actually travels: 0 <= lambda <= L_k, the chord to the next hit.
+Points that are not drawn are masked and replaced by their (finite) wall hit, so that no
+output is ever NaN and every gradient is finite.
+"""
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from caustic_fit.numerics import cross, dot, safe_div, safe_normalize, unit
+
+METHODS = ("autodiff", "coddington")
+
+
+class Caustic(eqx.Module):
+    """The caustic points of bounces 1..N on a grid of first-hit angles.
+
+    Attributes:
+        theta1: (M,) first-hit normal angles, radians.
+        points: (N, M, 2) caustic points in the cavity frame (the wall hit where not drawn).
+        lam: (N, M) distance from the wall hit to the caustic point along the unit ray
+            (0 where not finite).
+        hits: (N, M, 2) wall hit X_k from which bounce k's ray leaves.
+        hit_angle: (N, M) normal angle theta_k of that hit.
+        directions: (N, M, 2) unit direction r_k of the ray leaving X_k.
+        chord: (N, M) distance L_k from X_k to the next wall hit.
+        drawn: (N, M) bool, whether light draws the point (see the module docstring).
+        intensity: (N,) weight r^k of bounce k, with r the reflectivity.
+    """
+
+    theta1: jax.Array
+    points: jax.Array
+    lam: jax.Array
+    hits: jax.Array
+    hit_angle: jax.Array
+    directions: jax.Array
+    chord: jax.Array
+    drawn: jax.Array
+    intensity: jax.Array
+
+    @property
+    def bounces(self):
+        return self.points.shape[0]
+
+
+def theta_grid(samples):
+    """The first-hit grid -pi + 2 pi j / M, j = 0..M-1 (M = ``samples``)."""
+    return -np.pi + 2 * np.pi * np.arange(samples) / samples
+
+
+def _trace(wall, source, theta1, bounces):
+    """Trace the rays of first-hit angles ``theta1`` (M,) through ``bounces`` hits.
+
+    Returns (theta, X, r, chord), each stacked over bounces first: hit angles (N, M),
+    hits (N, M, 2), unit outgoing directions (N, M, 2), chords (N, M); and ``lit`` (M,)
+    and the unit incident direction (M, 2) at the first hit.
+    """
+    x1 = wall.point(theta1)
+    n1 = unit(theta1)
+    # A source exactly at x1 gives no direction; -n1 is a finite stand-in, masked below.
+    d, has_direction = safe_normalize(source.incident(x1), -n1)
+    arrives_from_inside = dot(n1, d) > 0
+    lit = has_direction & arrives_from_inside
+    # Unlit rays are traced backwards (a real interior trace) so they stay finite.
+    d = jnp.where(arrives_from_inside[..., None], d, -d)
+
+    def bounce(carry, _):
+        theta, x, u = carry
+        n = unit(theta)
+        r = u - 2 * dot(u, n)[..., None] * n
+        theta_next, chord = wall.exit(x, r)
+        return (theta_next, wall.point(theta_next), r), (theta, x, r, chord)
+
+    _, (theta, x, r, chord) = jax.lax.scan(
+        bounce, (theta1, x1, d), None, length=bounces, unroll=True
+    )
+    return (theta, x, r, chord), (lit, d)
+
+
+def _lambda_autodiff(wall, source, theta1, bounces):
+    trace = functools.partial(_trace, wall, source, bounces=bounces)
+    ((theta, x, r, chord), (lit, _)), ((_, dx, dr, _), _) = jax.jvp(
+        trace, (theta1,), (jnp.ones_like(theta1),)
+    )
+    denominator = cross(dr, r)
+    lam = safe_div(-cross(dx, r), denominator)
+    return lam, denominator != 0, (theta, x, r, chord), lit
+
+
+def _lambda_coddington(wall, source, theta1, bounces):
+    (theta, x, r, chord), (lit, _) = _trace(wall, source, theta1, bounces)
+    # cos i > 0: the outgoing ray points inwards, against the outward normal.
+    focal = safe_div(2.0, wall.curvature_radius(theta) * -dot(unit(theta), r))
+
+    def focus(vergence, per_bounce):
+        focal, chord = per_bounce
+        w = focal - vergence  # 1 / s'
+        lam = safe_div(1.0, w)
+        # The focus acts as the next bounce's source, at distance L - s' before it.
+        next_vergence = safe_div(w, chord * w - 1.0)
+        ok = (w != 0) & (chord * w != 1.0)
+        return next_vergence, (lam, ok)
+
+    vergence = source.inverse_vergence(x[0])
+    _, (lam, ok) = jax.lax.scan(focus, vergence, (focal, chord))
+    # Once a focus sits exactly on a wall hit, later bounces have no finite source.
+    ok = jnp.cumprod(ok, axis=0).astype(bool)
+    return lam, ok, (theta, x, r, chord), lit
+
+
+@eqx.filter_jit
+def caustic(wall, source, theta1, bounces, reflectivity=1.0, method="autodiff"):
+    """Caustic points of bounces 1..``bounces`` for the rays of first-hit angles ``theta1``.
+
+    Arguments:
+        wall: a wall of ``caustic_fit.cavity`` (Circle, Ellipse, Fourier).
+        source: a ``caustic_fit.source.Source``.
+        theta1: (M,) first-hit normal angles, radians (``theta_grid(M)`` for the full turn).
+        bounces: number of reflections N >= 1 (a Python int; one compilation per value).
+        reflectivity: r, the fraction of power kept at each reflection.
+        method: "autodiff" (the envelope condition with forward-mode derivatives) or
+            "coddington" (the tangential focus recursion).
+
+    Returns:
+        A ``Caustic``. Nothing in it is NaN: points light does not draw are masked in
+        ``drawn`` and hold their wall hit.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if not isinstance(bounces, int) or bounces < 1:
+        raise ValueError(f"bounces must be an integer >= 1, got {bounces!r}")
+    theta1 = jnp.asarray(theta1, dtype=float)
+    solve = _lambda_autodiff if method == "autodiff" else _lambda_coddington
+    lam, ok, (theta, x, r, chord), lit = solve(wall, source, theta1, bounces)
+    finite = jnp.isfinite(lam) & jnp.all(jnp.isfinite(x), axis=-1) & jnp.isfinite(chord)
+    drawn = lit & ok & finite & (lam >= 0) & (lam <= chord)
+    lam = jnp.where(finite & ok, lam, 0.0)
+    points = jnp.where(drawn[..., None], x + lam[..., None] * r, x)
+    intensity = jnp.asarray(reflectivity, dtype=float) ** jnp.arange(1, bounces + 1)
+    return Caustic(theta1, points, lam, x, theta, r, chord, drawn, intensity)
+
+
+def drawn_segments(result, periodic=True):
+    """Split each bounce's drawn points into runs of consecutive grid points.
+
+    Arguments:
+        result: a ``Caustic``.
+        periodic: whether ``theta1`` covers the full turn, so that a run through the
+            last grid point goes on at the first.
+
+    Returns:
+        For each bounce, a list of (theta1 (m,), points (m, 2)) numpy arrays.
+    """
+    theta1 = np.asarray(result.theta1)
+    points = np.asarray(result.points)
+    drawn = np.asarray(result.drawn)
+    out = []
+    for k in range(drawn.shape[0]):
+        runs = _runs(drawn[k], periodic)
+        out.append([(theta1[idx], points[k, idx]) for idx in runs])
+    return out
+
+
+def _runs(mask, periodic):
+    """Index arrays of the runs of True in ``mask``, joined across the end if periodic."""
+    m = mask.size
+    if mask.all():
+        return [np.arange(m)]
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    runs = [np.arange(a, b) for a, b in zip(starts, stops)]
+    if periodic and len(runs) > 1 and mask[0] and mask[-1]:
+        runs = [np.concatenate([runs[-1], runs[0]])] + runs[1:-1]
+    return runs

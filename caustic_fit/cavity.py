@@ -1,0 +1,322 @@
+"""Walls: strictly convex curves given by their support function.
+
+A wall is described by its support function h(theta), theta the angle of the outward
+normal n = (cos, sin); t = (-sin, cos). Everything else follows from h and its
+derivatives, which are taken by autodiff (never by hand):
+
+- boundary point   x(theta) = h n + h' t
+- radius of curvature rho(theta) = h + h''  (> 0 for a strictly convex wall)
+
+A pose (centre c, rotation a) acts on the support function as
+h(theta) = h_local(theta - a) + c . n(theta), so the formulas above hold in the cavity
+frame with no further bookkeeping (a translation adds nothing to rho).
+
+All methods are pure functions of the wall's array fields, broadcast over ``theta`` and
+are safe under ``jit``, ``vmap`` and ``grad``.
+"""
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from caustic_fit.numerics import cross, dot, safe_arctan2, safe_div, safe_sqrt, unit
+
+# Fixed iteration counts keep the exit solve a pure, vmappable function; the bracketed
+# Newton iteration converges quadratically, so 40 steps are far more than it needs.
+_NEWTON_STEPS = 40
+# Two last Newton steps are taken with gradients on: each step squares the error, so the
+# result is exact to third order in a parameter change, which makes first and second
+# derivatives (a gradient of the forward-mode envelope) those of the exact solution.
+_DIFFERENTIABLE_STEPS = 2
+
+
+def _is_traced(*values):
+    return any(isinstance(v, jax.core.Tracer) for v in values)
+
+
+class Pose(eqx.Module):
+    """Where a wall sits in the cavity frame.
+
+    Attributes:
+        center: (2,) position of the wall's own origin, in length units.
+        rotation: () rotation of the wall's own x axis, radians counter-clockwise.
+    """
+
+    center: jax.Array
+    rotation: jax.Array
+
+    def __init__(self, center=(0.0, 0.0), rotation=0.0):
+        self.center = jnp.asarray(center, dtype=float)
+        self.rotation = jnp.asarray(rotation, dtype=float)
+
+
+class AbstractWall(eqx.Module):
+    """A strictly convex wall given by its support function (see the module docstring)."""
+
+    pose: eqx.AbstractVar[Pose]
+
+    @abc.abstractmethod
+    def local_support(self, phi):
+        """Support function in the wall's own frame, at normal angles ``phi`` (radians)."""
+
+    def support(self, theta):
+        """Support function h(theta) in the cavity frame, length units."""
+        c = self.pose.center
+        return (
+            self.local_support(theta - self.pose.rotation)
+            + c[0] * jnp.cos(theta)
+            + c[1] * jnp.sin(theta)
+        )
+
+    def _support_and_slope(self, theta):
+        return jax.jvp(self.support, (theta,), (jnp.ones_like(theta),))
+
+    def support_derivatives(self, theta):
+        """(h, h', h'') at ``theta``, by forward-mode autodiff of ``support``."""
+        (h, h1), (_, h2) = jax.jvp(
+            self._support_and_slope, (theta,), (jnp.ones_like(theta),)
+        )
+        return h, h1, h2
+
+    def point(self, theta):
+        """Boundary point x(theta) = h n + h' t; shape ``theta.shape + (2,)``."""
+        h, h1 = self._support_and_slope(theta)
+        c, s = jnp.cos(theta), jnp.sin(theta)
+        return jnp.stack([h * c - h1 * s, h * s + h1 * c], axis=-1)
+
+    def normal(self, theta):
+        """Outward unit normal n(theta); shape ``theta.shape + (2,)``."""
+        return unit(theta)
+
+    def curvature_radius(self, theta):
+        """Radius of curvature rho = h + h'' at ``theta``, length units."""
+        h, _, h2 = self.support_derivatives(theta)
+        return h + h2
+
+    def mean_radius(self):
+        """Perimeter / (2 pi), which is the mean of h over theta (Cauchy's formula).
+
+        The trapezoid rule on 256 angles is exact for a Fourier wall of order < 256 and
+        spectrally accurate for an ellipse.
+        """
+        phi = jnp.linspace(0.0, 2 * jnp.pi, 256, endpoint=False)
+        return jnp.mean(self.local_support(phi))
+
+    def signed_distance(self, p):
+        """Distance from ``p`` (..., 2) to the wall: > 0 inside, < 0 outside.
+
+        Inside, it is the distance to the nearest support line; outside, minus the
+        distance to the wall (both are min over theta of h(theta) - n . p). A grid of
+        2048 angles brackets the minimum and four Newton steps on its slope polish it.
+        """
+        p = jnp.asarray(p, dtype=float)
+        grid = jnp.linspace(-jnp.pi, jnp.pi, 2048, endpoint=False)
+        gap = self.support(grid) - p[..., None, :] @ unit(grid).T
+        theta = grid[jnp.argmin(gap, axis=-1)]
+
+        def slope_and_curvature(theta):
+            h, h1, h2 = self.support_derivatives(theta)
+            n = unit(theta)
+            t = jnp.stack([-n[..., 1], n[..., 0]], axis=-1)
+            return h1 - dot(t, p), h + h2 - (h - dot(n, p))
+
+        for _ in range(4):
+            g, g1 = slope_and_curvature(theta)
+            theta = theta - safe_div(g, g1)
+        return self.support(theta) - dot(unit(theta), p)
+
+    def min_curvature_radius(self, samples=None):
+        """(theta, rho) where rho = h + h'' is smallest on a dense grid of angles."""
+        samples = samples or self._convexity_samples()
+        theta = jnp.linspace(-jnp.pi, jnp.pi, samples, endpoint=False)
+        rho = self.curvature_radius(theta)
+        i = jnp.argmin(rho)
+        return theta[i], rho[i]
+
+    def _convexity_samples(self):
+        return 64
+
+    def exit(self, p, u):
+        """Where the ray p + s u, from a point inside or on the wall, leaves it.
+
+        Arguments:
+            p: (..., 2) start point, inside the wall or on it.
+            u: (..., 2) unit direction; from a point on the wall it must point inwards.
+
+        Returns:
+            (theta, s): the normal angle of the exit point and the distance to it.
+
+        This generic version solves f(theta) = det(x(theta) - p, u) = 0 by Newton's
+        method safeguarded by bisection, on the half turn where n . u > 0: there
+        f' = -rho (n . u) < 0, so f is monotone and the exit is its only root.
+        """
+        phi = safe_arctan2(u[..., 1], u[..., 0])
+        p0, u0, wall0 = jax.lax.stop_gradient((p, u, self))
+
+        def f_and_slope(wall, theta, p, u):
+            h, h1, h2 = wall.support_derivatives(theta)
+            n = unit(theta)
+            x = h[..., None] * n + h1[..., None] * jnp.stack([-n[..., 1], n[..., 0]], -1)
+            return cross(x - p, u), -(h + h2) * dot(n, u)
+
+        def newton_or_bisect(_, state):
+            theta, lo, hi = state
+            f, f1 = f_and_slope(wall0, theta, p0, u0)
+            lo = jnp.where(f > 0, theta, lo)
+            hi = jnp.where(f > 0, hi, theta)
+            step = theta - safe_div(f, f1)
+            inside = (step > lo) & (step < hi)
+            return jnp.where(inside, step, 0.5 * (lo + hi)), lo, hi
+
+        phi = jax.lax.stop_gradient(phi)
+        half = jnp.pi / 2
+        start = wall0._exit_guess(p0, u0, phi)
+        theta, _, _ = jax.lax.fori_loop(
+            0,
+            _NEWTON_STEPS,
+            newton_or_bisect,
+            (jnp.clip(start, phi - half + 1e-12, phi + half - 1e-12), phi - half, phi + half),
+        )
+        theta = jax.lax.stop_gradient(theta)
+        for _ in range(_DIFFERENTIABLE_STEPS):
+            f, f1 = f_and_slope(self, theta, p, u)
+            theta = theta - safe_div(f, f1)
+        return theta, dot(self.point(theta) - p, u)
+
+    def _exit_guess(self, p, u, phi):
+        """A start for the exit solve: the exit from the circle of mean radius."""
+        c = self.pose.center
+        q = p - c
+        b = dot(q, u)
+        disc = b * b - dot(q, q) + self.mean_radius() ** 2
+        s = -b + safe_sqrt(disc)
+        hit = q + s[..., None] * u
+        return phi + jnp.angle(
+            jnp.exp(1j * (safe_arctan2(hit[..., 1], hit[..., 0]) - phi))
+        )
+
+
+def _exit_distance_quadratic(a, b, c):
+    """Larger root of a s^2 + 2 b s + c = 0 with c <= 0, without cancellation."""
+    disc = safe_sqrt(b * b - a * c)
+    # b <= 0: the usual formula adds two non-negative terms; b > 0: rationalised.
+    return jnp.where(b <= 0, safe_div(-b + disc, a), safe_div(-c, b + disc))
+
+
+class Circle(AbstractWall):
+    """Circle of radius ``radius`` (length units), h = radius."""
+
+    radius: jax.Array
+    pose: Pose
+
+    def __init__(self, radius, pose=None):
+        self.radius = jnp.asarray(radius, dtype=float)
+        self.pose = pose if pose is not None else Pose()
+
+    def __check_init__(self):
+        if not _is_traced(self.radius) and not float(self.radius) > 0:
+            raise ValueError(f"circle radius must be positive, got {float(self.radius)}")
+
+    def local_support(self, phi):
+        return self.radius + 0.0 * phi
+
+    def exit(self, p, u):
+        q = p - self.pose.center
+        s = _exit_distance_quadratic(dot(u, u), dot(q, u), dot(q, q) - self.radius**2)
+        hit = q + s[..., None] * u
+        return safe_arctan2(hit[..., 1], hit[..., 0]), s
+
+
+class Ellipse(AbstractWall):
+    """Ellipse with semi-axis ``a`` along the rotation angle and ``b`` across it.
+
+    Its support function (ERRATA E4) is h(phi) = sqrt(a^2 cos^2 phi + b^2 sin^2 phi).
+    """
+
+    a: jax.Array
+    b: jax.Array
+    pose: Pose
+
+    def __init__(self, a, b, pose=None):
+        self.a = jnp.asarray(a, dtype=float)
+        self.b = jnp.asarray(b, dtype=float)
+        self.pose = pose if pose is not None else Pose()
+
+    def __check_init__(self):
+        if not _is_traced(self.a, self.b) and not (float(self.a) > 0 and float(self.b) > 0):
+            raise ValueError(
+                f"ellipse semi-axes must be positive, got a={float(self.a)}, b={float(self.b)}"
+            )
+
+    def local_support(self, phi):
+        return jnp.sqrt((self.a * jnp.cos(phi)) ** 2 + (self.b * jnp.sin(phi)) ** 2)
+
+    def _to_local(self, v):
+        c, s = jnp.cos(self.pose.rotation), jnp.sin(self.pose.rotation)
+        return jnp.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1)
+
+    def exit(self, p, u):
+        q = self._to_local(p - self.pose.center)
+        w = self._to_local(u)
+        inv = jnp.stack([1 / self.a**2, 1 / self.b**2])
+        s = _exit_distance_quadratic(dot(w * inv, w), dot(q * inv, w), dot(q * inv, q) - 1.0)
+        hit = (q + s[..., None] * w) * inv
+        return safe_arctan2(hit[..., 1], hit[..., 0]) + self.pose.rotation, s
+
+
+class Fourier(AbstractWall):
+    """Wall with h(phi) = r0 + sum_{k=2}^{K} c_k cos(k phi) + s_k sin(k phi).
+
+    Orders 0 and 1 are left out on purpose: order 1 is a translation, which the pose
+    carries. ``c`` and ``s`` hold the coefficients of orders 2..K, in length units.
+    Constructing a wall that is not strictly convex (min rho <= 0) raises ValueError
+    naming the angle and rho there.
+    """
+
+    r0: jax.Array
+    c: jax.Array
+    s: jax.Array
+    pose: Pose
+
+    def __init__(self, r0, c=(), s=(), pose=None):
+        self.r0 = jnp.asarray(r0, dtype=float)
+        c = jnp.atleast_1d(jnp.asarray(c, dtype=float))
+        s = jnp.atleast_1d(jnp.asarray(s, dtype=float))
+        order = max(c.shape[0], s.shape[0], 1)
+        self.c = jnp.zeros(order).at[: c.shape[0]].set(c)
+        self.s = jnp.zeros(order).at[: s.shape[0]].set(s)
+        self.pose = pose if pose is not None else Pose()
+
+    def __check_init__(self):
+        if not _is_traced(self.r0, self.c, self.s):
+            check_convex(self)
+
+    @property
+    def orders(self):
+        return jnp.arange(2, 2 + self.c.shape[0])
+
+    def local_support(self, phi):
+        kphi = phi[..., None] * self.orders
+        return self.r0 + jnp.sum(self.c * jnp.cos(kphi) + self.s * jnp.sin(kphi), axis=-1)
+
+    def _convexity_samples(self):
+        # rho is a trigonometric polynomial of order K: 64 samples per order find its
+        # minimum to well under 1e-3 of its range.
+        return 64 * (int(self.c.shape[0]) + 2)
+
+
+def check_convex(wall):
+    """Raise ValueError unless the wall is strictly convex (rho > 0 everywhere).
+
+    The message names the angle (degrees) and the value of rho where it is smallest.
+    """
+    theta, rho = (float(v) for v in wall.min_curvature_radius())
+    if not np.isfinite(rho) or rho <= 0:
+        raise ValueError(
+            f"wall is not convex: radius of curvature rho = {rho:.6g} "
+            f"at theta = {np.degrees(theta):.3f} deg (rho = h + h'' must be > 0)"
+        )
+    return wall
