@@ -47,6 +47,7 @@ class Caustic(eqx.Module):
         directions: (N, M, 2) unit direction r_k of the ray leaving X_k.
         chord: (N, M) distance L_k from X_k to the next wall hit.
         drawn: (N, M) bool, whether light draws the point (see the module docstring).
+        lit: (M,) bool, whether the source lights the first hit at all.
         intensity: (N,) weight r^k of bounce k, with r the reflectivity.
     """
 
@@ -58,6 +59,7 @@ class Caustic(eqx.Module):
     directions: jax.Array
     chord: jax.Array
     drawn: jax.Array
+    lit: jax.Array
     intensity: jax.Array
 
     @property
@@ -131,7 +133,7 @@ def _lambda_coddington(wall, source, theta1, bounces):
 
 
 @eqx.filter_jit
-def caustic(wall, source, theta1, bounces, reflectivity=1.0, method="autodiff"):
+def caustics(wall, source, theta1, bounces, reflectivity=1.0, method="autodiff"):
     """Caustic points of bounces 1..``bounces`` for the rays of first-hit angles ``theta1``.
 
     Arguments:
@@ -159,7 +161,7 @@ def caustic(wall, source, theta1, bounces, reflectivity=1.0, method="autodiff"):
     lam = jnp.where(finite & ok, lam, 0.0)
     points = jnp.where(drawn[..., None], x + lam[..., None] * r, x)
     intensity = jnp.asarray(reflectivity, dtype=float) ** jnp.arange(1, bounces + 1)
-    return Caustic(theta1, points, lam, x, theta, r, chord, drawn, intensity)
+    return Caustic(theta1, points, lam, x, theta, r, chord, drawn, lit, intensity)
 
 
 def drawn_segments(result, periodic=True):

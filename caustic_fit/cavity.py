@@ -114,7 +114,7 @@ class AbstractWall(eqx.Module):
         """
         p = jnp.asarray(p, dtype=float)
         grid = jnp.linspace(-jnp.pi, jnp.pi, 2048, endpoint=False)
-        gap = self.support(grid) - p[..., None, :] @ unit(grid).T
+        gap = self.support(grid) - jnp.einsum("...i,ji->...j", p, unit(grid))
         theta = grid[jnp.argmin(gap, axis=-1)]
 
         def slope_and_curvature(theta):
