@@ -176,7 +176,10 @@ def main(argv=None):
     """Run the command; returns the exit code (0, 1 or 2)."""
     from caustic_fit.io import InputError, RunError
 
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as done:  # --help, --version, or a usage error (already printed)
+        return done.code
     try:
         return args.func(args)
     except InputError as err:

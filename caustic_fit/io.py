@@ -92,7 +92,10 @@ def _load_table(text, table, folder):
     if not path.is_file():
         packaged = data_dir("model") / folder / (text if text.endswith(".toml") else text + ".toml")
         if not packaged.is_file():
-            raise InputError(f"no such file or {folder[:-1]} name: {text!r}")
+            raise InputError(
+                f"{text!r} is not a spec (KIND:KEY=VALUE,...), a file, nor a packaged "
+                f"{table} name (no such file)"
+            )
         path = packaged
     try:
         data = tomllib.loads(path.read_text())
