@@ -43,7 +43,6 @@ class Caustic(eqx.Module):
         lam: (N, M) distance from the wall hit to the caustic point along the unit ray
             (0 where not finite).
         hits: (N, M, 2) wall hit X_k from which bounce k's ray leaves.
-        hit_angle: (N, M) normal angle theta_k of that hit.
         directions: (N, M, 2) unit direction r_k of the ray leaving X_k.
         chord: (N, M) distance L_k from X_k to the next wall hit.
         drawn: (N, M) bool, whether light draws the point (see the module docstring).
@@ -55,7 +54,6 @@ class Caustic(eqx.Module):
     points: jax.Array
     lam: jax.Array
     hits: jax.Array
-    hit_angle: jax.Array
     directions: jax.Array
     chord: jax.Array
     drawn: jax.Array
@@ -75,9 +73,9 @@ def theta_grid(samples):
 def _trace(wall, source, theta1, bounces):
     """Trace the rays of first-hit angles ``theta1`` (M,) through ``bounces`` hits.
 
-    Returns (theta, X, r, chord), each stacked over bounces first: hit angles (N, M),
-    hits (N, M, 2), unit outgoing directions (N, M, 2), chords (N, M); and ``lit`` (M,)
-    and the unit incident direction (M, 2) at the first hit.
+    Returns (X, n, r, chord), each stacked over bounces first: hits (N, M, 2), outward
+    normals there (N, M, 2), unit outgoing directions (N, M, 2), chords (N, M); and
+    ``lit`` (M,) and the unit incident direction (M, 2) at the first hit.
     """
     x1 = wall.point(theta1)
     n1 = unit(theta1)
@@ -89,32 +87,31 @@ def _trace(wall, source, theta1, bounces):
     d = jnp.where(arrives_from_inside[..., None], d, -d)
 
     def bounce(carry, _):
-        theta, x, u = carry
-        n = unit(theta)
+        x, n, u = carry
         r = u - 2 * dot(u, n)[..., None] * n
-        theta_next, chord = wall.exit(x, r)
-        return (theta_next, wall.point(theta_next), r), (theta, x, r, chord)
+        x_next, n_next, chord = wall.exit_hit(x, r)
+        return (x_next, n_next, r), (x, n, r, chord)
 
-    _, (theta, x, r, chord) = jax.lax.scan(
-        bounce, (theta1, x1, d), None, length=bounces, unroll=True
+    _, (x, n, r, chord) = jax.lax.scan(
+        bounce, (x1, n1, d), None, length=bounces, unroll=True
     )
-    return (theta, x, r, chord), (lit, d)
+    return (x, n, r, chord), (lit, d)
 
 
 def _lambda_autodiff(wall, source, theta1, bounces):
     trace = functools.partial(_trace, wall, source, bounces=bounces)
-    ((theta, x, r, chord), (lit, _)), ((_, dx, dr, _), _) = jax.jvp(
+    ((x, n, r, chord), (lit, _)), ((dx, _, dr, _), _) = jax.jvp(
         trace, (theta1,), (jnp.ones_like(theta1),)
     )
     denominator = cross(dr, r)
     lam = safe_div(-cross(dx, r), denominator)
-    return lam, denominator != 0, (theta, x, r, chord), lit
+    return lam, denominator != 0, (x, r, chord), lit
 
 
 def _lambda_coddington(wall, source, theta1, bounces):
-    (theta, x, r, chord), (lit, _) = _trace(wall, source, theta1, bounces)
+    (x, n, r, chord), (lit, _) = _trace(wall, source, theta1, bounces)
     # cos i > 0: the outgoing ray points inwards, against the outward normal.
-    focal = safe_div(2.0, wall.curvature_radius(theta) * -dot(unit(theta), r))
+    focal = safe_div(2.0, wall.curvature_radius_at(n) * -dot(n, r))
 
     def focus(vergence, per_bounce):
         focal, chord = per_bounce
@@ -129,7 +126,7 @@ def _lambda_coddington(wall, source, theta1, bounces):
     _, (lam, ok) = jax.lax.scan(focus, vergence, (focal, chord))
     # Once a focus sits exactly on a wall hit, later bounces have no finite source.
     ok = jnp.cumprod(ok, axis=0).astype(bool)
-    return lam, ok, (theta, x, r, chord), lit
+    return lam, ok, (x, r, chord), lit
 
 
 @eqx.filter_jit
@@ -155,13 +152,13 @@ def caustics(wall, source, theta1, bounces, reflectivity=1.0, method="autodiff")
         raise ValueError(f"bounces must be an integer >= 1, got {bounces!r}")
     theta1 = jnp.asarray(theta1, dtype=float)
     solve = _lambda_autodiff if method == "autodiff" else _lambda_coddington
-    lam, ok, (theta, x, r, chord), lit = solve(wall, source, theta1, bounces)
+    lam, ok, (x, r, chord), lit = solve(wall, source, theta1, bounces)
     finite = jnp.isfinite(lam) & jnp.all(jnp.isfinite(x), axis=-1) & jnp.isfinite(chord)
     drawn = lit & ok & finite & (lam >= 0) & (lam <= chord)
     lam = jnp.where(finite & ok, lam, 0.0)
     points = jnp.where(drawn[..., None], x + lam[..., None] * r, x)
     intensity = jnp.asarray(reflectivity, dtype=float) ** jnp.arange(1, bounces + 1)
-    return Caustic(theta1, points, lam, x, theta, r, chord, drawn, lit, intensity)
+    return Caustic(theta1, points, lam, x, r, chord, drawn, lit, intensity)
 
 
 def drawn_segments(result, periodic=True):

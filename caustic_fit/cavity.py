@@ -186,6 +186,19 @@ class AbstractWall(eqx.Module):
             theta = theta - safe_div(f, f1)
         return theta, dot(self.point(theta) - p, u)
 
+    def exit_hit(self, p, u):
+        """Like ``exit``, but returns (point (..., 2), outward normal (..., 2), distance).
+
+        The bounce tracer uses this form: circles and ellipses give it without any
+        trigonometry, which is most of the cost of a bounce.
+        """
+        theta, s = self.exit(p, u)
+        return self.point(theta), unit(theta), s
+
+    def curvature_radius_at(self, normal):
+        """Radius of curvature where the outward normal is the unit vector ``normal``."""
+        return self.curvature_radius(safe_arctan2(normal[..., 1], normal[..., 0]))
+
     def _exit_guess(self, p, u, phi):
         """A start for the exit solve: the exit from the circle of mean radius."""
         c = self.pose.center
@@ -223,11 +236,18 @@ class Circle(AbstractWall):
     def local_support(self, phi):
         return self.radius + 0.0 * phi
 
-    def exit(self, p, u):
+    def exit_hit(self, p, u):
         q = p - self.pose.center
         s = _exit_distance_quadratic(dot(u, u), dot(q, u), dot(q, q) - self.radius**2)
         hit = q + s[..., None] * u
-        return safe_arctan2(hit[..., 1], hit[..., 0]), s
+        return hit + self.pose.center, hit / self.radius, s
+
+    def exit(self, p, u):
+        _, normal, s = self.exit_hit(p, u)
+        return safe_arctan2(normal[..., 1], normal[..., 0]), s
+
+    def curvature_radius_at(self, normal):
+        return self.radius + 0.0 * normal[..., 0]
 
 
 class Ellipse(AbstractWall):
@@ -254,17 +274,30 @@ class Ellipse(AbstractWall):
     def local_support(self, phi):
         return jnp.sqrt((self.a * jnp.cos(phi)) ** 2 + (self.b * jnp.sin(phi)) ** 2)
 
-    def _to_local(self, v):
-        c, s = jnp.cos(self.pose.rotation), jnp.sin(self.pose.rotation)
-        return jnp.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1)
+    def _rotate(self, v, sign):
+        c, s = jnp.cos(self.pose.rotation), sign * jnp.sin(self.pose.rotation)
+        return jnp.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
 
-    def exit(self, p, u):
-        q = self._to_local(p - self.pose.center)
-        w = self._to_local(u)
+    def exit_hit(self, p, u):
+        q = self._rotate(p - self.pose.center, -1.0)
+        w = self._rotate(u, -1.0)
         inv = jnp.stack([1 / self.a**2, 1 / self.b**2])
         s = _exit_distance_quadratic(dot(w * inv, w), dot(q * inv, w), dot(q * inv, q) - 1.0)
-        hit = (q + s[..., None] * w) * inv
-        return safe_arctan2(hit[..., 1], hit[..., 0]) + self.pose.rotation, s
+        hit = q + s[..., None] * w
+        # The gradient of x^2/a^2 + y^2/b^2 is along the normal; it is never zero on the wall.
+        grad = hit * inv
+        normal = grad / jnp.sqrt(dot(grad, grad))[..., None]
+        return self._rotate(hit, 1.0) + self.pose.center, self._rotate(normal, 1.0), s
+
+    def exit(self, p, u):
+        _, normal, s = self.exit_hit(p, u)
+        return safe_arctan2(normal[..., 1], normal[..., 0]), s
+
+    def curvature_radius_at(self, normal):
+        # rho = a^2 b^2 / h^3, with h the support along the normal (in the local frame).
+        m = self._rotate(normal, -1.0)
+        h = jnp.sqrt((self.a * m[..., 0]) ** 2 + (self.b * m[..., 1]) ** 2)
+        return (self.a * self.b) ** 2 / h**3
 
 
 class Fourier(AbstractWall):

@@ -1,7 +1,8 @@
 """Independent brute-force reference for caustic envelopes inside a convex wall.
 
-Pure numpy, float64.  Nothing here imports the library under test; the point of this
-module is to compute the same quantities by a different route, so that the tests can
+Pure numpy, float64.  Nothing here imports the library under test, and it was
+written without reading it: the point is to compute the same quantities by a different
+route (ray tracing and secant intersections, no derivatives), so that the tests can
 compare the two.
 
 Geometry
@@ -30,10 +31,15 @@ Ray family
 Rays are parametrised by the first-hit normal angle theta1.  Bounce k (k = 1..B) has
 hit point X_k, unit outgoing direction r_k and chord L_k = |X_{k+1} - X_k|.  The
 caustic point of bounce k is E_k = X_k + lam_k r_k, found by brute force: trace the rays
-at theta1 -+ eps, intersect their bounce-k lines, measure the intersection from X_k
-along r_k, and Richardson-extrapolate over eps, eps/2, eps/4 (the symmetric secant
-intersection is an even function of eps).  eps is chosen per ray and per bounce from a
-pilot estimate of how fast the bounce-k line turns with theta1.
+at theta1 -+ h, intersect their bounce-k lines and measure the intersection from X_k
+along r_k.  That value is an even function of h, lam + c2 h^2 + c4 h^4 + ..., so it is
+computed on a ladder of h (14 halvings from 0.01 / rate, rate = how fast the bounce-k
+line turns and the hits move with theta1, how grazing the path is) and extrapolated to
+h = 0 in a Richardson tableau; per ray the entry with the smallest robust error
+estimate is kept, which balances truncation against roundoff.  The estimate comes
+back as lam_err.  Everything runs in float64; envelope(..., dtype=np.longdouble)
+repeats it in x87 extended precision where numpy has it (x86-64 Linux), for
+ill-conditioned rays.
 
 Public API
 ----------
@@ -59,12 +65,21 @@ H_START = 0.01    # first theta1 half-step of the ladder, divided by the rate
 H_RATIO = 2.0     # ratio between successive half-steps (error ~ h^2: factor 4)
 H_LEVELS = 14     # number of half-steps: H_START/rate ... H_START/rate/2^13
 H_MAX_ORDER = 4   # highest Richardson order (removes h^2 .. h^8)
+H_ERR_FACTOR = 4.0  # lam_err = H_ERR_FACTOR * estimate + H_ERR_FLOOR * R
+H_ERR_FLOOR = 2e-12
+H_WINDOW = 2      # an error estimate must hold over this many further rows
 EPS_PILOT = 1e-6  # step of the pilot estimate of the turning rate
 
 
 # ---------------------------------------------------------------------------------
 # Walls
 # ---------------------------------------------------------------------------------
+
+def _float_array(x):
+    """np.asarray keeping a floating dtype (float64 or longdouble), else float64."""
+    x = np.asarray(x)
+    return x if x.dtype.kind == "f" else x.astype(np.float64)
+
 
 def _pose(wall):
     """(cx, cy, rotation) of a wall dict, defaults 0."""
@@ -86,7 +101,7 @@ def support(wall, theta):
     theta: array (...) of outward normal angles [rad].
     Returns (h, h', h''), each (...), in length units.
     """
-    theta = np.asarray(theta, dtype=float)
+    theta = _float_array(theta)
     cx, cy, rot = _pose(wall)
     ct, st = np.cos(theta), np.sin(theta)
     # translation part: h_T = c.n ; h_T' = c.t ; h_T'' = -c.n
@@ -121,7 +136,7 @@ def support(wall, theta):
 
 def radius_of_curvature(wall, theta):
     """rho(theta) = h + h'' (...), length units; > 0 for a strictly convex wall."""
-    theta = np.asarray(theta, dtype=float)
+    theta = _float_array(theta)
     kind = wall["kind"]
     if kind == "circle":
         return float(wall["radius"]) + 0 * theta
@@ -140,7 +155,7 @@ def boundary_point(wall, theta):
     theta: (...) [rad].  Returns (..., 2).  Exact for circle and ellipse; from the
     analytic h, h' for a Fourier wall.
     """
-    theta = np.asarray(theta, dtype=float)
+    theta = _float_array(theta)
     cx, cy, rot = _pose(wall)
     kind = wall["kind"]
     if kind == "circle":
@@ -174,7 +189,7 @@ def mean_radius(wall):
 
 
 def _inside(wall, P):
-    """Bool (...): point(s) P (..., 2) strictly inside the wall (sampled for Fourier)."""
+    """Bool (...): P (..., 2) strictly inside the wall (sampled for Fourier)."""
     P = np.asarray(P, dtype=float)
     cx, cy, rot = _pose(wall)
     q = P - np.array([cx, cy])
@@ -199,13 +214,17 @@ def _quadratic_exit(A, B, C):
         return np.where(B < 0, (-B + sq) / A, -C / (B + sq))
 
 
-def _exit(wall, p, u, iters_bisect=6, iters_newton=8):
+def _exit(wall, p, u, on_wall=False, iters_bisect=6, max_newton=100):
     """Where the ray p + s u (p inside or on the wall, u unit) leaves the wall.
 
     p, u: (M, 2).  Returns s (M,) [length, = chord when p is on the wall],
     theta (M,) normal angle at the exit and X (M, 2) the exit point.  A start point on
     the wall is skipped automatically when u points inward (the exit is the other
     root); when u points outward the result is p itself (s ~ 0).
+    on_wall: p is a previous hit, on the wall up to rounding; circle and ellipse then
+    use the exact zero root (C = 0), which keeps near-grazing chords accurate.
+    Fourier: bracketed solve, a few bisection steps then bracket-safeguarded Newton
+    iterated (on the unconverged rays only) to full float64 precision.
     """
     cx, cy, rot = _pose(wall)
     kind = wall["kind"]
@@ -214,7 +233,7 @@ def _exit(wall, p, u, iters_bisect=6, iters_newton=8):
         q = p - np.array([cx, cy])
         A = np.sum(u * u, axis=-1)
         B = np.sum(q * u, axis=-1)
-        C = np.sum(q * q, axis=-1) - a * a
+        C = 0.0 * B if on_wall else np.sum(q * q, axis=-1) - a * a
         s = _quadratic_exit(A, B, C)
         X = p + s[:, None] * u
         th = np.arctan2(X[:, 1] - cy, X[:, 0] - cx)
@@ -228,7 +247,7 @@ def _exit(wall, p, u, iters_bisect=6, iters_newton=8):
         ia, ib = 1.0 / (a * a), 1.0 / (b * b)
         A = ia * ux * ux + ib * uy * uy
         B = ia * px * ux + ib * py * uy
-        C = ia * px * px + ib * py * py - 1.0
+        C = 0.0 * B if on_wall else ia * px * px + ib * py * py - 1.0
         s = _quadratic_exit(A, B, C)
         xl, yl = px + s * ux, py + s * uy
         th = np.arctan2(yl * ib, xl * ia) + rot
@@ -239,7 +258,6 @@ def _exit(wall, p, u, iters_bisect=6, iters_newton=8):
 
     # Fourier: f(theta) = det(x(theta) - p, u) is strictly decreasing on the half
     # circle n(theta).u > 0 (f' = -rho n.u), f >= 0 at its start, <= 0 at its end.
-    # A few bisection steps, then Newton safeguarded by the bracket.
     ux, uy = u[:, 0], u[:, 1]
     th_u = np.arctan2(uy, ux)
     lo, hi = th_u - np.pi / 2, th_u + np.pi / 2
@@ -253,15 +271,24 @@ def _exit(wall, p, u, iters_bisect=6, iters_newton=8):
             lo = np.where(pos, mid, lo)
             hi = np.where(pos, hi, mid)
         th = 0.5 * (lo + hi)
-        for _ in range(iters_newton):
-            x, y, rho, ct, st = _fourier_eval(coef, th, True)
-            fv = (x - px) * uy - (y - py) * ux
-            fp = -rho * (ct * ux + st * uy)
-            lo = np.where(fv > 0, th, lo)
-            hi = np.where(fv < 0, th, hi)
-            new = th - fv / fp
-            ok = (new >= lo) & (new <= hi)
-            th = np.where(fv == 0, th, np.where(ok, new, 0.5 * (lo + hi)))
+        act = np.flatnonzero(np.isfinite(th))
+        for _ in range(max_newton):
+            if act.size == 0:
+                break
+            t, l, h = th[act], lo[act], hi[act]
+            aux, auy = ux[act], uy[act]
+            x, y, rho, ct, st = _fourier_eval(coef, t, True)
+            fv = (x - px[act]) * auy - (y - py[act]) * aux
+            fp = -rho * (ct * aux + st * auy)
+            l = np.where(fv > 0, t, l)
+            h = np.where(fv < 0, t, h)
+            new = t - fv / fp
+            ok = (new >= l) & (new <= h)
+            t_new = np.where(fv == 0, t, np.where(ok, new, 0.5 * (l + h)))
+            done = ((fv == 0) | (ok & (np.abs(new - t) <= 1e-12))
+                    | (h - l <= 4 * np.finfo(t.dtype).eps * (1 + np.abs(t))))
+            th[act], lo[act], hi[act] = t_new, l, h
+            act = act[~done]
     x, y, _, _, _ = _fourier_eval(coef, th, False)
     X = np.stack([x, y], axis=-1)
     s = (x - px) * ux + (y - py) * uy
@@ -318,8 +345,8 @@ def _incident(wall, source, theta1, X1):
     if kind == "point":
         d = X1 - np.array([float(source["x"]), float(source["y"])])
     elif kind == "parallel":
-        phi = float(source["from_angle"])
-        d = np.broadcast_to(-np.array([np.cos(phi), np.sin(phi)]), X1.shape).copy()
+        phi = np.asarray(float(source["from_angle"]), dtype=X1.dtype)
+        d = np.broadcast_to(-np.stack([np.cos(phi), np.sin(phi)]), X1.shape).copy()
     else:
         raise ValueError(f"unknown source kind {kind!r}")
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -350,7 +377,7 @@ def _trace_raw(wall, source, theta1, depth, last_exit=True):
             rs.append(r)
             if k == depth - 1 and not last_exit:
                 break
-            s, th, X = _exit(wall, X, r)
+            s, th, X = _exit(wall, X, r, on_wall=True)
             Xs.append(X)
             ths.append(th)
             Ls.append(s)
@@ -360,11 +387,11 @@ def _trace_raw(wall, source, theta1, depth, last_exit=True):
             "cos1": cos1}
 
 
-def _as_theta1(theta1):
-    return np.atleast_1d(np.asarray(theta1, dtype=float)).ravel()
+def _as_theta1(theta1, dtype=np.float64):
+    return np.atleast_1d(np.asarray(theta1, dtype=dtype)).ravel()
 
 
-def trace(wall, source, theta1, bounces):
+def trace(wall, source, theta1, bounces, dtype=np.float64):
     """Trace the ray family through `bounces` reflections.
 
     theta1: (M,) first-hit normal angles [rad] (a scalar or any shape is flattened).
@@ -372,23 +399,25 @@ def trace(wall, source, theta1, bounces):
       X      (B, M, 2) hit points X_1..X_B
       r      (B, M, 2) unit outgoing directions after each hit
       L      (B, M)    chord X_k -> X_{k+1}
-      theta  (B, M)    normal angle of each hit
+      theta  (B, M)    normal angle of each hit, wrapped to (-pi, pi]
       lit    (M,)      first hit lit: n1.d > 0
       cos1   (M,)      n1.d_hat (cosine of the first angle of incidence, signed)
       d_hat  (M, 2)    unit incident direction at the first hit
     Entries of unlit rays are NaN.
+    dtype: working precision (np.longdouble: 80-bit extended on x86-64 Linux, the
+    same as float64 on some platforms); results are returned as float64.
     """
-    theta1 = _as_theta1(theta1)
+    theta1 = _as_theta1(theta1, dtype)
     raw = _trace_raw(wall, source, theta1, bounces)
     lit = np.isfinite(raw["cos1"]) & (raw["cos1"] > 0)
     out = {"X": raw["X"][:bounces].copy(), "r": raw["r"].copy(),
-           "L": raw["L"][:bounces].copy(), "theta": raw["theta"][:bounces].copy()}
+           "L": raw["L"][:bounces].copy(), "theta": _wrap(raw["theta"][:bounces])}
     for key in out:
         out[key][:, ~lit] = np.nan
     out["lit"] = lit
     out["cos1"] = raw["cos1"]
     out["d_hat"] = raw["d_hat"]
-    return out
+    return {k: v if v.dtype == bool else v.astype(np.float64) for k, v in out.items()}
 
 
 def _wrap(a):
@@ -410,22 +439,22 @@ def _line_lambda(Xm, rm, Xp, rp, X0, r0):
     return np.sum(Q * r0, axis=-1)
 
 
-def _ridders(T0, fac, max_order=H_MAX_ORDER):
+def _richardson_select(T0, fac, max_order=H_MAX_ORDER, window=H_WINDOW):
     """Vectorised Richardson/Neville extrapolation to h -> 0 of values even in h,
-    choosing per column the tableau entry with the smallest estimated error (as in
-    Ridders' method, but over the whole ladder: no early stop).
+    with a per-column choice of the step (in the spirit of Ridders' method).
 
     T0: (n, M) values at half-steps h_0 > h_1 > ... with h_{i-1}/h_i = sqrt(fac).
-    Entry T[i][j] (j >= 1) removes the h^2..h^2j terms using rows i-j..i; its error
-    estimate is the largest of |T[i][j] - T[i][j-1]|, |T[i][j] - T[i-1][j-1]| and
-    |T[i][j] - T[i-1][j]| (four values must agree, so that a chance crossing at a
-    too large h is not mistaken for convergence).
-    Returns (value (M,), error estimate (M,), row index of the chosen entry (M,)).
+    Entry T[i][j] (1 <= j <= max_order) removes the h^2..h^2j terms using rows
+    i-j..i; its error estimate is the largest of |T[i][j] - T[i][j-1]|,
+    |T[i][j] - T[i-1][j-1]| and |T[i][j] - T[i-1][j]|.  Row i's candidate is its entry
+    of smallest estimate.  Noisy values (small h, roundoff) agree by chance now and
+    then, so the estimate of row i is the largest over rows i..i+window, which a
+    chance agreement does not survive; the row of smallest such estimate is chosen.
+    Returns (value (M,), error estimate (M,), row index (M,)).
     """
     n, M = T0.shape
-    best = np.full(M, np.inf)
-    ans = np.full(M, np.nan)
-    row = np.zeros(M, dtype=int)
+    vals = np.full((n, M), np.nan, dtype=T0.dtype)
+    errs = np.full((n, M), np.inf, dtype=T0.dtype)
     prev = [T0[0]]
     with np.errstate(invalid="ignore"):
         for i in range(1, n):
@@ -435,25 +464,33 @@ def _ridders(T0, fac, max_order=H_MAX_ORDER):
                 err = np.maximum(np.abs(t - cur[j - 1]), np.abs(t - prev[j - 1]))
                 if j < len(prev):
                     err = np.maximum(err, np.abs(t - prev[j]))
-                upd = err < best
-                best = np.where(upd, err, best)
-                ans = np.where(upd, t, ans)
-                row = np.where(upd, i, row)
+                err = np.where(np.isfinite(err), err, np.inf)
+                upd = err < errs[i]
+                errs[i] = np.where(upd, err, errs[i])
+                vals[i] = np.where(upd, t, vals[i])
                 cur.append(t)
             prev = cur
-    return ans, best, row
+    pad = np.concatenate([errs, np.full((window, M), np.inf, dtype=errs.dtype)])
+    werr = errs.copy()
+    for w in range(1, window + 1):
+        werr = np.maximum(werr, pad[w:w + n])
+    # rows whose window runs past the ladder are used only if nothing else is finite
+    row = np.argmin(werr, axis=0)
+    cols = np.arange(M)
+    return vals[row, cols], werr[row, cols], row
 
 
 def envelope(wall, source, theta1, bounces, h_start=H_START, h_ratio=H_RATIO,
-             levels=H_LEVELS, eps_pilot=EPS_PILOT):
+             levels=H_LEVELS, eps_pilot=EPS_PILOT, dtype=np.float64):
     """Brute-force caustic (envelope) points of bounces 1..B for the ray family.
 
     theta1: (M,) first-hit normal angles [rad].
     For each ray and bounce k the rays at theta1 -+ h are traced, their bounce-k lines
     intersected and the intersection measured from X_k along r_k(theta1); this is
     lam(h) = lam + c2 h^2 + c4 h^4 + ...  It is evaluated on the ladder
-    h = h0 / h_ratio^i (i < levels) and extrapolated to h = 0 with Ridders' method,
-    which also picks the step where truncation and roundoff balance.  The ladder
+    h = h0 / h_ratio^i (i < levels) and extrapolated to h = 0 by a Richardson
+    (Neville) tableau whose entry of smallest robust error estimate is kept, which
+    balances truncation against roundoff per ray (see _richardson_select).  The ladder
     starts at h0 = h_start / rate, rate = max(1, |d psi_k/d theta1|,
     max_{j<=k} |d theta_j/d theta1|, 1/min_{j<=k} cos(i_j), R/|x_1 - S|): how fast
     the bounce-k line turns, the hits move, how grazing the path is and how close the
@@ -462,18 +499,23 @@ def envelope(wall, source, theta1, bounces, h_start=H_START, h_ratio=H_RATIO,
     Returns everything from trace() plus (B = bounces):
       E        (B, M, 2) caustic points X_k + lam_k r_k
       lam      (B, M)    signed distance along r_k [length]; < 0: virtual (behind X_k)
-      lam_err  (B, M)    Ridders' error estimate of lam [length]
+      lam_err  (B, M)    error bound estimate of lam [length]: 4 x the tableau's
+                         estimate + 2e-12 R.  Measured against Coddington it covered
+                         all but ~0.1% of points, those with errors <= 5e-11 R.  Tests
+                         should skip points whose lam_err exceeds their tolerance.
       eps      (B, M)    the half-step h of the chosen tableau entry [rad]
       drawn    (B, M)    lit & finite & 0 <= lam <= L
       margin   (B, M)    min(cos1, lam/R, (L-lam)/R), R = mean_radius; > 0 iff drawn.
                          Unlit rays: cos1 (< 0).  Lit rays with non-finite lam: NaN.
     Entries of unlit rays (E, lam, lam_err) are NaN.
+    dtype: working precision, as in trace(); np.longdouble (x86-64) cuts the roundoff
+    by ~2000x, useful at ill-conditioned rays.  Results are float64.
     """
-    theta1 = _as_theta1(theta1)
+    theta1 = _as_theta1(theta1, dtype)
     M = theta1.size
     B = int(bounces)
     R = mean_radius(wall)
-    out = trace(wall, source, theta1, B)
+    out = trace(wall, source, theta1, B, dtype=dtype)
     lit = out["lit"]
     cen = _trace_raw(wall, source, theta1, B)
 
@@ -509,7 +551,8 @@ def envelope(wall, source, theta1, bounces, h_start=H_START, h_ratio=H_RATIO,
         T0 = _line_lambda(Xk[:n].reshape(levels, M, 2), rk[:n].reshape(levels, M, 2),
                           Xk[n:].reshape(levels, M, 2), rk[n:].reshape(levels, M, 2),
                           X0[k][None], r0[k][None])
-        lam[k], lam_err[k], row = _ridders(T0, h_ratio ** 2)
+        lam[k], werr, row = _richardson_select(T0, h_ratio ** 2)
+        lam_err[k] = H_ERR_FACTOR * werr + H_ERR_FLOOR * R
         eps[k] = hs[row, np.arange(M)]
 
     lam[:, ~lit] = np.nan
@@ -519,7 +562,7 @@ def envelope(wall, source, theta1, bounces, h_start=H_START, h_ratio=H_RATIO,
     with np.errstate(invalid="ignore"):
         drawn = lit[None, :] & finite & (lam >= 0) & (lam <= L)
         margin = np.minimum(np.minimum(out["cos1"][None, :], lam / R), (L - lam) / R)
-    margin = np.where(lit[None, :], margin, out["cos1"][None, :] + 0 * lam)
+    margin = np.where(lit[None, :], margin, np.broadcast_to(out["cos1"], lam.shape))
     margin = np.where(lit[None, :] & ~finite, np.nan, margin)
     out.update({"E": out["X"] + lam[..., None] * out["r"], "lam": lam,
                 "lam_err": lam_err, "eps": eps, "drawn": drawn, "margin": margin})
@@ -566,7 +609,7 @@ def cardioid(a, phi):
     """Circle radius a at the origin, point source on the rim at (a, 0): the one-bounce
     caustic rho(phi) = (2a/3)(1 + cos phi) about the cusp (-a/3, 0).
     phi: (...) polar angle about the cusp.  Returns (..., 2)."""
-    phi = np.asarray(phi, dtype=float)
+    phi = _float_array(phi)
     rho = (2.0 * a / 3.0) * (1 + np.cos(phi))
     return np.stack([-a / 3.0 + rho * np.cos(phi), rho * np.sin(phi)], axis=-1)
 
@@ -575,25 +618,33 @@ def nephroid(a, t):
     """Circle radius a at the origin, parallel light travelling along -x
     (from_angle = 0): (a/4)(3 cos t - cos 3t, 3 sin t - sin 3t).  t (...) equals the
     first-hit normal angle theta1 (lit for cos t < 0).  Returns (..., 2)."""
-    t = np.asarray(t, dtype=float)
+    t = _float_array(t)
     return (a / 4.0) * np.stack([3 * np.cos(t) - np.cos(3 * t),
                                  3 * np.sin(t) - np.sin(3 * t)], axis=-1)
 
 
 def circle_general(a, mu, t):
     """Circle radius a at the origin, point source at (mu a, 0); t (...) the polar
-    angle of the hit point (= theta1).  One-bounce caustic point (..., 2)."""
-    t = np.asarray(t, dtype=float)
-    mu = np.asarray(mu, dtype=float)
-    c, s = np.cos(t), np.sin(t)
+    angle of the hit point (= theta1).  One-bounce caustic point (..., 2):
+      x = mu (1 - 3 mu cos t + 2 mu cos^3 t) / (3 mu cos t - 1 - 2 mu^2),
+      y = 2 mu^2 sin^3 t / (1 + 2 mu^2 - 3 mu cos t),
+    evaluated with u = 1 - cos t = 2 sin^2(t/2) so that the 0/0 at mu = 1, t -> 0
+    does not cost digits: with D = -(1 - mu)(1 - 2 mu) - 3 mu u (the denominator of
+    x), x = mu ((1 - mu) - 3 mu u + 6 mu u^2 - 2 mu u^3) / D, y = -2 mu^2 sin^3 t / D.
+    """
+    t = _float_array(t)
+    mu = _float_array(mu)
+    u = 2 * np.sin(t / 2) ** 2
+    s = np.sin(t)
+    D = -(1 - mu) * (1 - 2 * mu) - 3 * mu * u
     with np.errstate(invalid="ignore", divide="ignore"):
-        x = mu * (1 - 3 * mu * c + 2 * mu * c ** 3) / (3 * mu * c - 1 - 2 * mu ** 2)
-        y = 2 * mu ** 2 * s ** 3 / (1 + 2 * mu ** 2 - 3 * mu * c)
+        x = mu * ((1 - mu) - 3 * mu * u + 6 * mu * u ** 2 - 2 * mu * u ** 3) / D
+        y = -2 * mu ** 2 * s ** 3 / D
     return a * np.stack(np.broadcast_arrays(x, y), axis=-1)
 
 
 def ellipse_focus(a, b, focus_sign, cx=0.0, cy=0.0, rotation=0.0):
-    """Focus (+-sqrt(a^2-b^2), 0) of the (posed) ellipse, (..., 2)."""
+    """Focus focus_sign * (sqrt(a^2-b^2), 0) of the (posed) ellipse, (..., 2)."""
     f = np.asarray(focus_sign, dtype=float) * np.sqrt(a * a - b * b)
     return np.stack(np.broadcast_arrays(cx + np.cos(rotation) * f,
                                         cy + np.sin(rotation) * f), axis=-1)
@@ -608,11 +659,13 @@ def ellipse_focus_image(a, b, focus_sign, cx=0.0, cy=0.0, rotation=0.0):
 def circle_lambda_unnormalised(a, d, theta):
     """ERRATA E3: lam = a (d cos th - a) / (3 a d cos th - a^2 - 2 d^2) for a circle of
     radius a and source (d, 0), in the convention r = H (x - S) NOT normalised (the
-    length along the unit ray is lam * |x - S|).  Broadcast over a, d, theta."""
-    a, d, theta = (np.asarray(v, dtype=float) for v in (a, d, theta))
-    c = np.cos(theta)
+    length along the unit ray is lam * |x - S|).  Broadcast over a, d, theta.
+    Evaluated with u = 1 - cos th = 2 sin^2(th/2):
+    lam = a ((d - a) - d u) / (-(a - d)(a - 2 d) - 3 a d u), exact 1/3 at d = a."""
+    a, d, theta = (_float_array(v) for v in (a, d, theta))
+    u = 2 * np.sin(theta / 2) ** 2
     with np.errstate(invalid="ignore", divide="ignore"):
-        return a * (d * c - a) / (3 * a * d * c - a * a - 2 * d * d)
+        return a * ((d - a) - d * u) / (-(a - d) * (a - 2 * d) - 3 * a * d * u)
 
 
 # ---------------------------------------------------------------------------------
@@ -620,69 +673,69 @@ def circle_lambda_unnormalised(a, d, theta):
 # ---------------------------------------------------------------------------------
 
 def _main():
-    np.set_printoptions(precision=3)
+    """Measure the brute force against the closed forms and Coddington; print errors
+    as fractions of the wall's mean radius R."""
     M = 2000
     th = np.linspace(-np.pi, np.pi, M, endpoint=False) + 1e-3
     worst = {}
+    t_start = time.perf_counter()
 
     def report(name, err):
-        worst[name] = err
-        print(f"  {name:55s} {err:9.2e}")
+        worst[name] = float(err)
+        print(f"  {name:58s} {err:9.2e}")
 
-    print("circle lambda reference values (a = 10, theta = 1.1):")
     a = 10.0
     wall = {"kind": "circle", "radius": a}
-    for dd, ref in [(10, 0.33333), (8, 0.53478), (6, 0.80556), (2, 1.12557)]:
-        src = {"kind": "point", "x": dd, "y": 0.0}
-        env = envelope(wall, src, [1.1], 1)
-        x = boundary_point(wall, 1.1)
-        lu = env["lam"][0, 0] / np.linalg.norm(x - [dd, 0])
+    print("ERRATA circle lambda reference values (a = 10, theta = 1.1), unnormalised:")
+    for dd, refv in [(10, 0.33333), (8, 0.53478), (6, 0.80556), (2, 1.12557)]:
+        env = envelope(wall, {"kind": "point", "x": dd, "y": 0.0}, [1.1], 1)
+        lu = env["lam"][0, 0] / np.linalg.norm(boundary_point(wall, 1.1) - [dd, 0])
         cf = circle_lambda_unnormalised(a, dd, 1.1)
-        print(f"    d={dd:2d}: brute {lu:.10f}  closed form {cf:.10f}  ERRATA {ref}"
-              f"  |brute-cf| {abs(lu - cf):.1e}")
-        assert abs(round(float(lu), 5) - ref) <= 1e-5 + 1e-12
-        worst[f"lambda d={dd}"] = abs(lu - cf)
+        print(f"    d={dd:2d}: brute {lu:.12f}  closed form {cf:.12f}  ERRATA {refv}")
+        assert abs(lu - refv) < 6e-6
+        report(f"|brute - closed form| lambda, d={dd}", abs(lu - cf))
 
-    print("max |E_brute - E_closed| / radius (one bounce, E inside the wall):")
+    print("one bounce, closed forms: max |E_brute - E_closed| / R over lit rays with E"
+          " inside:")
     for mu in [0.0, 0.3, 0.5, 0.7, 0.9, 1.0, 1.5, 3.0]:
-        src = {"kind": "point", "x": mu * a, "y": 0.0}
-        env = envelope(wall, src, th, 1)
-        E, ok = env["E"][0], env["lit"] & _inside(wall, env["E"][0])
-        ref = circle_general(a, mu, th)
-        report(f"circle_general mu={mu}", np.nanmax(np.abs(E - ref)[ok]) / a)
+        env = envelope(wall, {"kind": "point", "x": mu * a, "y": 0.0}, th, 1)
+        ok = env["lit"] & _inside(wall, env["E"][0])
+        err = np.abs(env["E"][0] - circle_general(a, mu, th))[ok]
+        report(f"circle_general mu={mu} (t = theta1; {ok.sum()} points)", err.max() / a)
     env = envelope(wall, {"kind": "point", "x": a, "y": 0.0}, th, 1)
-    E = env["E"][0][env["lit"]]
-    q = E - [-a / 3, 0]
-    rad = np.hypot(q[:, 0], q[:, 1])
-    res = np.abs(rad - np.linalg.norm(cardioid(a, np.arctan2(q[:, 1], q[:, 0]))
-                                      - [-a / 3, 0], axis=-1))
-    report("cardioid (radial residual about the cusp)", res.max() / a)
-    dense = cardioid(a, np.linspace(-np.pi, np.pi, 200001))
-    dist = np.min(np.linalg.norm(E[::10, None] - dense[None, ::1], axis=-1), axis=1)
-    report("cardioid (distance to 2e5-sampled curve, every 10th)", dist.max() / a)
+    q = env["E"][0][env["lit"]] - [-a / 3, 0]
+    phi = np.arctan2(q[:, 1], q[:, 0])
+    res = np.abs(np.hypot(q[:, 0], q[:, 1]) - (2 * a / 3) * (1 + np.cos(phi)))
+    report("cardioid: radial residual about the cusp (>= distance)", res.max() / a)
     env = envelope(wall, {"kind": "parallel", "from_angle": 0.0}, th, 1)
     lit = env["lit"]
-    report("nephroid (t = theta1)", np.max(np.abs(env["E"][0][lit]
-                                                   - nephroid(a, th[lit]))) / a)
-
-    print("ellipse, source at a focus -> first-bounce point at the other focus:")
-    for pose in [dict(cx=0, cy=0, rotation=0), dict(cx=1.5, cy=-2.0, rotation=0.7)]:
+    report("nephroid (t = theta1)",
+           np.max(np.abs(env["E"][0][lit] - nephroid(a, th[lit]))) / a)
+    env = envelope(wall, {"kind": "point", "x": 0.0, "y": 0.0}, th, 6)
+    report("source at the centre: every bounce's E at the centre (6 bounces)",
+           np.max(np.abs(env["E"])) / a)
+    for ea, eb, pose in [(10.0, 6.0, dict(cx=0, cy=0, rotation=0)),
+                         (10.0, 6.0, dict(cx=1.5, cy=-2.0, rotation=0.7)),
+                         (10.0, 3.0, dict(cx=-1.0, cy=0.5, rotation=-2.0))]:
         for sign in (+1, -1):
-            ea, eb = 10.0, 6.0
             w = {"kind": "ellipse", "a": ea, "b": eb, **pose}
             F = ellipse_focus(ea, eb, sign, **pose)
             env = envelope(w, {"kind": "point", "x": F[0], "y": F[1]}, th, 1)
             assert env["drawn"][0].all()
             err = np.max(np.linalg.norm(env["E"][0] - ellipse_focus_image(
                 ea, eb, sign, **pose), axis=-1)) / mean_radius(w)
-            report(f"ellipse focus sign={sign:+d} pose={tuple(pose.values())}", err)
+            report(f"ellipse {ea:g}x{eb:g} focus {sign:+d} pose "
+                   f"{tuple(float(v) for v in pose.values())}: E1 = other focus", err)
 
-    print("bounces 1..6: max |lam_brute - lam_Coddington| / R over drawn points")
-    print("  (and over all lit points with E inside the wall), per bounce:")
+    print("bounces 1..6 against Coddington, max |lam_brute - lam_codd| / R per bounce")
+    print("  over drawn points; then max over lit points with E inside the wall; the")
+    print("  largest lam_err/R among drawn points; rays with lam_err > 1e-10 R; time:")
     walls = {
         "circle": {"kind": "circle", "radius": 10.0, "cx": 0.5, "cy": -0.3},
-        "ellipse": {"kind": "ellipse", "a": 10.0, "b": 7.0, "cx": 0.4, "cy": 0.2,
-                    "rotation": 0.5},
+        "ellipse .7": {"kind": "ellipse", "a": 10.0, "b": 7.0, "cx": 0.4, "cy": 0.2,
+                       "rotation": 0.5},
+        "ellipse .4": {"kind": "ellipse", "a": 10.0, "b": 4.0, "cx": 0.4, "cy": 0.2,
+                       "rotation": 0.5},
         "fourier": {"kind": "fourier", "r0": 10.0, "c": {2: 0.5, 4: 0.1},
                     "s": {3: -0.2}, "cx": -0.3, "cy": 0.4, "rotation": 0.3},
     }
@@ -694,37 +747,85 @@ def _main():
         "parallel": {"kind": "parallel", "from_angle": 2.0},
     }
     timings = {}
+    missed = 0
     for wname, w in walls.items():
         R = mean_radius(w)
         for sname, src in sources.items():
             t0 = time.perf_counter()
             env = envelope(w, src, th, 6)
             timings[(wname, sname)] = time.perf_counter() - t0
-            lc = coddington_lambda(w, src, env)
-            dev = np.abs(env["lam"] - lc) / R
+            dev = np.abs(env["lam"] - coddington_lambda(w, src, env)) / R
+            drawn = env["drawn"]
             ins = env["lit"][None] & _inside(w, env["E"])
-            per_d = [np.nanmax(np.where(env["drawn"][k], dev[k], 0)) for k in range(6)]
-            per_i = [np.nanmax(np.where(ins[k], dev[k], 0)) for k in range(6)]
-            est = np.nanmax(np.where(env["drawn"], env["lam_err"], 0)) / R
-            print(f"  {wname:8s} {sname:10s} drawn " + " ".join(f"{e:8.1e}" for e in per_d)
-                  + f" | inside {max(per_i):8.1e} | est {est:7.1e}"
+            per_d = [np.max(np.where(drawn[k], dev[k], 0)) for k in range(6)]
+            per_i = np.max(np.where(ins, dev, 0))
+            est = env["lam_err"] / R
+            flagged = int((drawn & (est > 1e-10)).sum())
+            good = drawn & (est <= 1e-10)
+            missed += int((drawn & (dev > est)).sum())   # lam_err failed to cover
+            print(f"  {wname:10s} {sname:10s} " + " ".join(f"{e:7.1e}" for e in per_d)
+                  + f" | ins {per_i:7.1e} | est {np.max(np.where(drawn, est, 0)):7.1e}"
+                  + f" | >1e-10: {flagged:3d} of {int(drawn.sum()):5d}"
                   + f" | {timings[(wname, sname)]:.2f}s")
             worst[f"{wname} {sname} drawn"] = max(per_d)
-            worst[f"{wname} {sname} inside"] = max(per_i)
+            worst[f"{wname} {sname} drawn, lam_err <= 1e-10 R"] = float(
+                np.max(np.where(good, dev, 0)))
+    print(f"  drawn points whose error exceeds lam_err: {missed}")
+    w_ok = [v for k, v in worst.items() if k.endswith("<= 1e-10 R")]
+    print(f"  worst error over drawn points with lam_err <= 1e-10 R: {max(w_ok):.2e}")
 
-    print("Fourier solver vs exact circle (r0 only, posed), 6 bounces:")
+    print("ellipse 10x6, source at a focus: every bounce's caustic is a focus again,")
+    print("  but the pencil contracts by ~(a-c)/(a+c) per bounce, so brute force loses")
+    print("  about log10((a+c)/(a-c)) digits per bounce; max |E_k - focus| / R and")
+    print("  max lam_err / R per bounce:")
+    w = {"kind": "ellipse", "a": 10.0, "b": 6.0}
+    F = ellipse_focus(10.0, 6.0, 1)
+    env = envelope(w, {"kind": "point", "x": F[0], "y": F[1]}, th, 6)
+    R = mean_radius(w)
+    dF = np.minimum(np.linalg.norm(env["E"] - F, axis=-1),
+                    np.linalg.norm(env["E"] + F, axis=-1)) / R
+    print("  |E-F| " + " ".join(f"{np.max(np.where(env['drawn'][k], dF[k], 0)):7.1e}"
+                             for k in range(6)))
+    print("  est   " + " ".join(
+        f"{np.max(np.where(env['drawn'][k], env['lam_err'][k], 0)) / R:7.1e}"
+        for k in range(6)))
+
+    if np.finfo(np.longdouble).eps < 1e-18:
+        print("extended precision (np.longdouble) brute force, 400 rays x 6 bounces:")
+        th4 = th[::5]
+        for wname in ["ellipse .4", "fourier"]:
+            w = walls[wname]
+            R = mean_radius(w)
+            for sname in ["centre-ish", "parallel"]:
+                src = sources[sname]
+                e64 = envelope(w, src, th4, 6)
+                eld = envelope(w, src, th4, 6, dtype=np.longdouble)
+                m = e64["drawn"] & eld["drawn"]
+                lc = coddington_lambda(w, src, eld)
+                d1 = np.max(np.where(m, np.abs(eld["lam"] - lc), 0)) / R
+                d2 = np.max(np.where(m, np.abs(e64["lam"] - eld["lam"]), 0)) / R
+                print(f"  {wname:10s} {sname:10s} |ld - Coddington| {d1:7.1e}"
+                      f"   |float64 - ld| {d2:7.1e}")
+    else:
+        print("np.longdouble is float64 here: extended precision check skipped")
+
+    print("Fourier solver against the exact circle (r0 only, posed), 6 bounces:")
     fw = {"kind": "fourier", "r0": 10.0, "cx": 0.5, "cy": -0.3}
     cw = {"kind": "circle", "radius": 10.0, "cx": 0.5, "cy": -0.3}
-    src = sources["inside"]
-    ef, ec = envelope(fw, src, th, 6), envelope(cw, src, th, 6)
-    report("max |X_fourier - X_circle| / R", np.nanmax(np.abs(ef["X"] - ec["X"])) / 10)
-    ok = ef["drawn"] & ec["drawn"]
-    report("max |E_fourier - E_circle| / R (drawn)",
-           np.nanmax(np.abs(ef["E"] - ec["E"])[ok]) / 10)
+    for sname in ["inside", "outside", "parallel"]:
+        ef = envelope(fw, sources[sname], th, 6)
+        ec = envelope(cw, sources[sname], th, 6)
+        report(f"max |X_fourier - X_circle| / R, {sname}",
+               np.nanmax(np.abs(ef["X"] - ec["X"])) / 10)
+        ok = ef["drawn"] & ec["drawn"]
+        report(f"max |E_fourier - E_circle| / R (drawn), {sname}",
+               np.max(np.abs(ef["E"] - ec["E"])[ok]) / 10)
 
-    print(f"worst of everything above: {max(worst.values()):.2e}")
+    print(f"worst closed-form error: "
+          f"{max(v for k, v in worst.items() if 'drawn' not in k):.2e}")
     print("timings for 2000 rays x 6 bounces: " + ", ".join(
-        f"{w}/{s} {t:.2f}s" for (w, s), t in timings.items() if s == "inside"))
+        f"{w} {t:.2f}s" for (w, s), t in timings.items() if s == "inside"))
+    print(f"total {time.perf_counter() - t_start:.1f}s")
 
 
 if __name__ == "__main__":
