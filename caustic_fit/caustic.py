@@ -129,6 +129,13 @@ def _lambda_coddington(wall, source, theta1, bounces):
     return lam, ok, (x, r, chord), lit
 
 
+# Rays are traced in chunks of this many: every intermediate of a chunk stays in cache.
+# XLA on the CPU writes each of its ~60 fused loops out to memory, so on large arrays
+# the work is memory-bound, and 512 measured about 3x faster than unchunked
+# (benchmarks/bench_caustic.py prints the throughput).
+CHUNK = 512
+
+
 @eqx.filter_jit
 def caustics(wall, source, theta1, bounces, reflectivity=1.0, method="autodiff"):
     """Caustic points of bounces 1..``bounces`` for the rays of first-hit angles ``theta1``.
@@ -145,20 +152,42 @@ def caustics(wall, source, theta1, bounces, reflectivity=1.0, method="autodiff")
     Returns:
         A ``Caustic``. Nothing in it is NaN: points light does not draw are masked in
         ``drawn`` and hold their wall hit.
+
+    Raises:
+        ValueError: an unknown method, or bounces that is not an integer >= 1.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if not isinstance(bounces, int) or bounces < 1:
+    if isinstance(bounces, bool) or not isinstance(bounces, int) or bounces < 1:
         raise ValueError(f"bounces must be an integer >= 1, got {bounces!r}")
     theta1 = jnp.asarray(theta1, dtype=float)
+    if theta1.ndim != 1:
+        raise ValueError(f"theta1 must be one-dimensional, got shape {theta1.shape}")
+    rays = functools.partial(_rays, wall, source, bounces=bounces, method=method)
+    m = theta1.shape[0]
+    if m <= CHUNK:
+        parts = rays(theta1)
+    else:
+        padded = jnp.concatenate([theta1, jnp.full((-m) % CHUNK, theta1[-1])])
+        chunks = jax.lax.map(rays, padded.reshape(-1, CHUNK))
+        # (chunks, N, CHUNK, ...) -> (N, M, ...); lit has no bounce axis.
+        parts = [
+            jnp.moveaxis(a, 0, 1).reshape(a.shape[1], -1, *a.shape[3:])[:, :m] for a in chunks[:-1]
+        ] + [chunks[-1].reshape(-1)[:m]]
+    points, lam, x, r, chord, drawn, lit = parts
+    intensity = jnp.asarray(reflectivity, dtype=float) ** jnp.arange(1, bounces + 1)
+    return Caustic(theta1, points, lam, x, r, chord, drawn, lit, intensity)
+
+
+def _rays(wall, source, theta1, bounces, method):
+    """The per-ray work of ``caustics`` on one chunk of first-hit angles."""
     solve = _lambda_autodiff if method == "autodiff" else _lambda_coddington
     lam, ok, (x, r, chord), lit = solve(wall, source, theta1, bounces)
     finite = jnp.isfinite(lam) & jnp.all(jnp.isfinite(x), axis=-1) & jnp.isfinite(chord)
     drawn = lit & ok & finite & (lam >= 0) & (lam <= chord)
     lam = jnp.where(finite & ok, lam, 0.0)
     points = jnp.where(drawn[..., None], x + lam[..., None] * r, x)
-    intensity = jnp.asarray(reflectivity, dtype=float) ** jnp.arange(1, bounces + 1)
-    return Caustic(theta1, points, lam, x, r, chord, drawn, lit, intensity)
+    return points, lam, x, r, chord, drawn, lit
 
 
 def drawn_segments(result, periodic=True):

@@ -24,9 +24,11 @@ import numpy as np
 
 from caustic_fit.numerics import cross, dot, safe_arctan2, safe_div, safe_sqrt, unit
 
-# Fixed iteration counts keep the exit solve a pure, vmappable function; the bracketed
-# Newton iteration converges quadratically, so 40 steps are far more than it needs.
-_NEWTON_STEPS = 40
+# The bracketed Newton iteration stops once no angle moves by more than the tolerance
+# (or after the step limit, which bisection alone would meet to 1e-12 rad); the two
+# differentiable steps below then square the error twice, to machine precision.
+_NEWTON_STEPS = 60
+_NEWTON_TOLERANCE = 1e-9
 # Two last Newton steps are taken with gradients on: each step squares the error, so the
 # result is exact to third order in a parameter change, which makes first and second
 # derivatives (a gradient of the forward-mode envelope) those of the exact solution.
@@ -162,23 +164,25 @@ class AbstractWall(eqx.Module):
             x = h[..., None] * n + h1[..., None] * jnp.stack([-n[..., 1], n[..., 0]], -1)
             return cross(x - p, u), -(h + h2) * dot(n, u)
 
-        def newton_or_bisect(_, state):
-            theta, lo, hi = state
+        def newton_or_bisect(state):
+            i, theta, lo, hi, _ = state
             f, f1 = f_and_slope(wall0, theta, p0, u0)
             lo = jnp.where(f > 0, theta, lo)
             hi = jnp.where(f > 0, hi, theta)
             step = theta - safe_div(f, f1)
             inside = (step > lo) & (step < hi)
-            return jnp.where(inside, step, 0.5 * (lo + hi)), lo, hi
+            new = jnp.where(inside, step, 0.5 * (lo + hi))
+            return i + 1, new, lo, hi, jnp.max(jnp.abs(new - theta))
+
+        def not_done(state):
+            i, *_, change = state
+            return (i < _NEWTON_STEPS) & (change > _NEWTON_TOLERANCE)
 
         phi = jax.lax.stop_gradient(phi)
         half = jnp.pi / 2
-        start = wall0._exit_guess(p0, u0, phi)
-        theta, _, _ = jax.lax.fori_loop(
-            0,
-            _NEWTON_STEPS,
-            newton_or_bisect,
-            (jnp.clip(start, phi - half + 1e-12, phi + half - 1e-12), phi - half, phi + half),
+        start = jnp.clip(wall0._exit_guess(p0, u0, phi), phi - half + 1e-12, phi + half - 1e-12)
+        _, theta, *_ = jax.lax.while_loop(
+            not_done, newton_or_bisect, (0, start, phi - half, phi + half, jnp.inf)
         )
         theta = jax.lax.stop_gradient(theta)
         for _ in range(_DIFFERENTIABLE_STEPS):
@@ -274,6 +278,15 @@ class Ellipse(AbstractWall):
     def local_support(self, phi):
         return jnp.sqrt((self.a * jnp.cos(phi)) ** 2 + (self.b * jnp.sin(phi)) ** 2)
 
+    def support(self, theta):
+        # The same function as the generic one, written with the normal vector so that
+        # the cos and sin of theta are the only trigonometry (they are shared with n).
+        n = unit(theta)
+        m = self._rotate(n, -1.0)
+        return jnp.sqrt((self.a * m[..., 0]) ** 2 + (self.b * m[..., 1]) ** 2) + dot(
+            n, self.pose.center
+        )
+
     def _rotate(self, v, sign):
         c, s = jnp.cos(self.pose.rotation), sign * jnp.sin(self.pose.rotation)
         return jnp.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
@@ -332,8 +345,15 @@ class Fourier(AbstractWall):
         return jnp.arange(2, 2 + self.c.shape[0])
 
     def local_support(self, phi):
-        kphi = phi[..., None] * self.orders
-        return self.r0 + jnp.sum(self.c * jnp.cos(kphi) + self.s * jnp.sin(kphi), axis=-1)
+        # cos k phi and sin k phi by the angle-addition recurrence: one cos and one sin
+        # instead of 2 (K - 1), with an error of a few ulps per order.
+        c1, s1 = jnp.cos(phi), jnp.sin(phi)
+        ck, sk = c1, s1
+        h = self.r0 + 0.0 * phi
+        for j in range(self.c.shape[0]):
+            ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
+            h = h + self.c[j] * ck + self.s[j] * sk
+        return h
 
     def _convexity_samples(self):
         # rho is a trigonometric polynomial of order K: 64 samples per order find its
