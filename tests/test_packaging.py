@@ -1,0 +1,44 @@
+"""The wheel carries model/ and pipelines/, and the installed package finds them."""
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory):
+    out = tmp_path_factory.mktemp("wheel")
+    proc = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet", "-w", str(out), str(ROOT)],
+        capture_output=True, text=True,
+    )
+    if proc.returncode != 0:
+        pytest.skip(f"cannot build a wheel here: {proc.stderr.strip().splitlines()[-1:]}")
+    return next(out.glob("caustic_fit-*.whl"))
+
+
+def test_wheel_ships_model_and_pipelines(wheel):
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for path in ROOT.glob("model/**/*.toml"):
+        assert f"caustic_fit/{path.relative_to(ROOT).as_posix()}" in names
+    assert "caustic_fit/pipelines/README.md" in names
+
+
+def test_installed_package_finds_its_model_files_from_any_folder(wheel, tmp_path):
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target",
+                    str(target), str(wheel)], check=True)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    code = ("import caustic_fit.io as io; w = io.wall_from_spec('cup-4cm'); "
+            "print(io.data_dir('model'), float(w.radius))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=elsewhere, capture_output=True,
+                          text=True, env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"})
+    assert proc.returncode == 0, proc.stderr
+    folder, radius = proc.stdout.split()
+    assert Path(folder).is_relative_to(target) and float(radius) == 40.0
