@@ -828,7 +828,8 @@ def _splat(camera, bounces, acc, flux, u, v, order, weight):
     ws = jnp.concatenate([w * (1 - fu) * (1 - fv), w * fu * (1 - fv),
                           w * (1 - fu) * fv, w * fu * fv])
     acc = acc.at[idx].add(ws)
-    flux = flux + jnp.zeros(bounces + 1, F32).at[jnp.maximum(order, 0)].add(weight)
+    # float64 totals: a float32 sum over a chunk would drift by ~1e-3
+    flux = flux + jnp.zeros(bounces + 1).at[jnp.maximum(order, 0)].add(weight.astype(float))
     return acc, flux
 
 
@@ -904,7 +905,7 @@ def trace_floor(scene, rays=None, seed=None, progress=False):
 
     def work(worker):
         acc = jnp.zeros(((cam.height + 2) * (cam.width + 2),), F32)
-        flux = jnp.zeros(scene.bounces + 1, F32)
+        flux = jnp.zeros(scene.bounces + 1)
         totals = np.zeros(scene.bounces + 1)
         image = np.zeros((cam.height + 2) * (cam.width + 2))
         # float32 sums stay exact enough over a block of chunks; blocks add in float64
@@ -956,10 +957,6 @@ def _progress(total, enabled):
 # ---------------------------------------------------------------------------------------
 
 FLOOR, TABLE, INNER, OUTER, RIM, SKY = range(6)
-
-
-def _plane_point(camera, x, y):
-    return jnp.stack([x, y, jnp.zeros_like(x)], -1)
 
 
 @eqx.filter_jit
