@@ -238,3 +238,15 @@ def test_gradients_are_finite_at_singular_points(wall, source):
     assert leaves and all(np.all(np.isfinite(np.asarray(v))) for v in leaves)
     values = caustics(wall, source, theta1, 3)
     assert all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree_util.tree_leaves(values))
+
+
+def test_vmap_over_sources_matches_one_at_a_time():
+    wall = Ellipse(10.0, 7.0, Pose((0.5, 0.0), 0.3))
+    sources = [Source.point(2.0, 1.0), Source.point(-30.0, 4.0), Source.parallel(1.0)]
+    theta1 = jnp.asarray(theta_grid(256))
+    batch = Source(jnp.stack([s.xyw for s in sources]))
+    many = eqx.filter_vmap(lambda s: caustics(wall, s, theta1, 2), in_axes=eqx.if_array(0))(batch)
+    for i, s in enumerate(sources):
+        one = caustics(wall, s, theta1, 2)
+        np.testing.assert_array_equal(np.asarray(many.drawn[i]), np.asarray(one.drawn))
+        np.testing.assert_allclose(np.asarray(many.points[i]), np.asarray(one.points), atol=1e-12)
