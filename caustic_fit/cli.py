@@ -90,6 +90,10 @@ def build_parser():
         render = None
     if render is not None and hasattr(render, "add_command"):
         render.add_command(sub)
+    from caustic_fit import camera, ridges
+
+    for module in (camera, ridges):
+        module.add_command(sub)
     return parser
 
 

@@ -95,8 +95,8 @@ def to_luminance(image, gamma="srgb", name="image"):
             raise InputError(f"{name}: the image holds NaN or infinite values")
         lin = _decode_transfer(np.clip(a, 0, 1).astype(np.float32), gamma)
     if lin.ndim == 3:
-        lin = cv2.transform(np.ascontiguousarray(lin), _REC709[None, :])[:, :, 0] \
-            if lin.shape[2] == 3 else lin
+        lin = cv2.transform(np.ascontiguousarray(lin), _REC709[None, :])
+        lin = lin.reshape(lin.shape[:2])
     return np.ascontiguousarray(lin, dtype=np.float32)
 
 

@@ -40,10 +40,11 @@ import dataclasses
 import cv2
 import numpy as np
 
-from caustic_fit.io import InputError
+from caustic_fit.io import InputError, RunError
 
 PEAK_OFFSET = 0.765  # argmax of g, in units of sigma: the bias of an uncorrected ridge point
 SCALES = (1.0, 1.6, 2.5)  # px; Hessian scales (PSF widths ~0.8-2 px and somewhat beyond)
+_CHUNK = 128  # points per block of the profile fits
 _NOISE_GAIN = 0.244  # std of s^1.5 * d2/dx2 (Gaussian s) of unit white noise, times s^1.5
 
 
@@ -60,7 +61,12 @@ _T, _G = _profile_table()
 
 def caustic_profile(t):
     """The unit-sigma blurred fold profile g(t) (peak 1 at t = 0.765), for any array t."""
-    return np.interp(t, _T, _G, left=0.0, right=None)
+    # a uniform table: index arithmetic is several times faster than np.interp
+    x = (np.clip(t, _T[0], _T[-1]) - _T[0]) * ((len(_T) - 1) / (_T[-1] - _T[0]))
+    i = np.minimum(x.astype(np.int32), len(_T) - 2)
+    f = x - i
+    g0 = _G.take(i)
+    return g0 + f * (_G.take(i + 1) - g0)
 
 
 @dataclasses.dataclass
@@ -184,8 +190,8 @@ def _fit_profiles(image, p, n, width, polylines, correct_bias, symmetric_ratio):
     q = p[:, None, :] + tau[..., None] * n[:, None, :]
     prof = cv2.remap(image, q[..., 0].astype(np.float32), q[..., 1].astype(np.float32),
                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT).astype(np.float64)
-    sig_grid = np.geomspace(0.35, 4.0, 15)  # px
-    shifts = np.linspace(-0.8, 0.8, 17)  # px: where the maximum may sit around the Steger point
+    sig_grid = np.geomspace(0.35, 4.0, 12)  # px
+    shifts = np.linspace(-0.8, 0.8, 9)  # px: where the maximum may sit around the Steger point
     S, D = np.meshgrid(sig_grid, shifts, indexing="ij")
     sig = np.broadcast_to(S.ravel(), (N, S.size))
     rows = np.arange(N)
@@ -210,11 +216,14 @@ def _fit_profiles(image, p, n, width, polylines, correct_bias, symmetric_ratio):
     ok = np.isfinite(rss0)
     # a fold is one-sided: where a symmetric bump fits clearly better (the streak beyond a
     # cusp, a glint's flank, a thin bright line that is no caustic) the point is rejected
-    widths = np.geomspace(0.5, 4.0, 12)
+    widths = np.geomspace(0.5, 4.0, 7)
     Wg, Dg = np.meshgrid(widths, shifts, indexing="ij")
-    u = (tau[:, None, :] - Dg.ravel()[None, :, None]) / Wg.ravel()[None, :, None]
-    rss_g, A_g = _fit_basis(prof, tau, np.exp(-0.5 * u * u))
-    rss_g = np.where(A_g > 0, rss_g, np.inf).min(axis=1)
+    rss_g = np.empty(N)
+    for i in range(0, N, _CHUNK):
+        j = slice(i, i + _CHUNK)
+        u = (tau[j, None, :] - Dg.ravel()[None, :, None]) / Wg.ravel()[None, :, None]
+        r_, A_ = _fit_basis(prof[j], tau[j], np.exp(-0.5 * u * u))
+        rss_g[j] = np.where(A_ > 0, r_, np.inf).min(axis=1)
     ok &= rss0 <= symmetric_ratio * rss_g
     # one width per polyline: the median is stable where single fits are noisy
     sig_line = sigma.copy()
@@ -223,7 +232,7 @@ def _fit_profiles(image, p, n, width, polylines, correct_bias, symmetric_ratio):
         if len(good):
             sig_line[line] = np.median(sigma[good])
     # refit x0 with sigma fixed, on a fine grid, then a parabola
-    fine = np.linspace(-1.2, 1.2, 49)
+    fine = np.linspace(-1.2, 1.2, 25)
     x0c = -side[:, None] * PEAK_OFFSET * sig_line[:, None] + fine[None, :]
     sigc = np.broadcast_to(sig_line[:, None], x0c.shape)
     rss_p, A_p = _fit_rows(prof, tau, x0c, sigc, side[:, None])
@@ -242,8 +251,13 @@ def _fit_profiles(image, p, n, width, polylines, correct_bias, symmetric_ratio):
 def _fit_rows(prof, tau, x0, sigma, side):
     """Fit the fold profile with x0, sigma (N, K) candidates on per-point grids tau (N, T)."""
     side = np.broadcast_to(side, x0.shape)
-    u = side[..., None] * (tau[:, None, :] - x0[..., None]) / sigma[..., None]
-    return _fit_basis(prof, tau, caustic_profile(u))
+    sigma = np.broadcast_to(sigma, x0.shape)
+    rss, A = np.empty(x0.shape), np.empty(x0.shape)
+    for i in range(0, len(x0), _CHUNK):  # chunks: the (n, K, T) arrays stay in the cache
+        j = slice(i, i + _CHUNK)
+        u = side[j, :, None] * (tau[j, None, :] - x0[j, :, None]) / sigma[j, :, None]
+        rss[j], A[j] = _fit_basis(prof[j], tau[j], caustic_profile(u))
+    return rss, A
 
 
 def _fit_basis(prof, tau, h):
@@ -414,3 +428,131 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
     pos = pos[sel] + [c0, r0]
     return Ridges(pos, normal[sel], snr[sel], sigma[sel], scale[sel],
                   [remap[ln] for ln in out_lines], float(noise))
+
+
+# ---------------------------------------------------------------------------------------
+# From a photo file to ridges, and the command
+# ---------------------------------------------------------------------------------------
+
+
+def wall_band_px(ellipse):
+    """Width of the band along the outline left out (the wall, its reflections): 3% of the
+    minor semi-axis, at least 5 px."""
+    return max(5.0, 0.03 * ellipse.axes[1])
+
+
+def photo_ridges(lum, wall, outline=None, correct_bias=True):
+    """Outline, plane map and ridges of one luminance image.
+
+    Arguments:
+        lum: (H, W) float32 linear luminance (undistorted if a camera is known).
+        wall: the cavity (``caustic_fit.io.wall_from_spec``).
+        outline: an ``outline.ImageEllipse`` given by hand, or None to find it.
+
+    Returns:
+        (ellipse, plane_map, Ridges).
+
+    Raises:
+        RunError: no outline found. InputError: the cavity does not fit the outline.
+    """
+    from caustic_fit import outline as ol
+
+    if outline is None:
+        cx, cy, A, B, _ = ol.footprint_ellipse(wall)
+        outline = ol.find_outline(lum, cavity_aspect=B / A)
+    pmap = ol.plane_map(outline, wall)
+    mask = outline.mask(lum.shape, wall_band_px(outline))
+    if not mask.any():
+        raise RunError("the outline leaves no floor inside its wall band")
+    return outline, pmap, extract_ridges(lum, mask, correct_bias=correct_bias)
+
+
+def ridges_json(ellipse, pmap, r):
+    """The JSON document of ``caustic-fit ridges`` (see the README)."""
+    return {
+        "outline": ellipse.to_dict(),
+        "map": {"kind": pmap.kind, "plane_to_image": pmap.H.tolist()},
+        "points_px": r.points.round(4).tolist(),
+        "points": pmap.to_plane(r.points).round(5).tolist() if len(r) else [],
+        "normal_px": r.normal.round(5).tolist(),
+        "strength": r.strength.round(3).tolist(),
+        "sigma_px": r.sigma.round(4).tolist(),
+        "scale_px": r.scale.tolist(),
+        "polylines": [ln.tolist() for ln in r.polylines],
+        "noise": r.noise,
+        "bias_corrected": True,
+    }
+
+
+def draw_overlay(path, lum, ellipse, r):
+    """Write a PNG of the photo (display gamma) with the outline (cyan), the wall band
+    (blue) and the ridge polylines (red, green dots at the points)."""
+    from caustic_fit import io
+
+    top = max(float(np.percentile(lum, 99.7)), 1e-6)
+    g = (np.clip(lum / top, 0, 1) ** (1 / 2.2) * 255).astype(np.uint8)
+    im = cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
+    S = 4  # fixed-point shift: subpixel drawing
+    box = ((ellipse.center[0], ellipse.center[1]), (2 * ellipse.axes[0], 2 * ellipse.axes[1]),
+           ellipse.angle_deg)
+    cv2.ellipse(im, box, (255, 255, 0), 1, cv2.LINE_AA)
+    band = wall_band_px(ellipse)
+    cv2.ellipse(im, (box[0], (box[1][0] - 2 * band, box[1][1] - 2 * band), box[2]),
+                (255, 80, 0), 1, cv2.LINE_AA)
+    for ln in r.polylines:
+        pts = np.round(r.points[ln] * (1 << S)).astype(np.int32)
+        cv2.polylines(im, [pts], False, (0, 0, 255), 1, cv2.LINE_AA, S)
+    ok, buf = cv2.imencode(".png", im)
+    io.write_atomic(path, lambda f: f.write(buf.tobytes()))
+
+
+def add_command(sub):
+    """Add ``caustic-fit ridges PHOTO --cavity SPEC [--camera C] [--outline ...]``."""
+    p = sub.add_parser(
+        "ridges", help="extract subpixel caustic ridges from a photo",
+        description="Find the outline of the caustic plane and the caustic ridges inside it, "
+        "to subpixel accuracy, in pixels and in the cavity frame (bias-corrected).")
+    p.add_argument("photo", metavar="PHOTO")
+    p.add_argument("--cavity", required=True, metavar="SPEC", help="e.g. circle:radius=40")
+    p.add_argument("--camera", metavar="CAMERA", help="camera.toml (or OpenCV YAML): undistort")
+    p.add_argument("--outline", metavar="CX,CY,A,B,ANGLE",
+                   help="the plane's outline by hand: centre, semi-axes (px), angle (deg)")
+    p.add_argument("--gamma", default="srgb", metavar="G",
+                   help="transfer curve of the file: srgb (default), linear, or an exponent")
+    p.add_argument("--no-bias-correction", action="store_true",
+                   help="report the profile maxima instead of the fitted caustic positions")
+    p.add_argument("--json", metavar="PATH", help="write the result as JSON ('-': stdout)")
+    p.add_argument("--overlay", metavar="PNG", help="draw the outline and the ridges")
+    p.set_defaults(func=run_ridges)
+
+
+def run_ridges(args):
+    """Run ``caustic-fit ridges``; returns the exit code."""
+    from caustic_fit import camera as cam
+    from caustic_fit import imageio, io
+    from caustic_fit import outline as ol
+
+    wall = io.wall_from_spec(args.cavity)
+    ellipse = ol.parse_outline(args.outline) if args.outline else None
+    camera = cam.load_camera(args.camera) if args.camera else None
+    lum = imageio.read_photo(args.photo, gamma=args.gamma, camera=camera)
+    if ellipse is not None:
+        H, W = lum.shape
+        if not (0 <= ellipse.center[0] < W and 0 <= ellipse.center[1] < H):
+            raise io.InputError(f"--outline: the centre lies outside the {W} x {H} px photo")
+    if float(lum.max()) - float(lum.min()) <= 0:
+        raise io.RunError(f"{args.photo}: the photo is uniform: no cup, no caustic")
+    ellipse, pmap, r = photo_ridges(lum, wall, ellipse, not args.no_bias_correction)
+    if args.overlay:
+        draw_overlay(args.overlay, lum, ellipse, r)
+    if len(r) == 0:
+        raise io.RunError(f"{args.photo}: no caustic ridge found inside the outline")
+    doc = ridges_json(ellipse, pmap, r)
+    doc["bias_corrected"] = not args.no_bias_correction
+    if args.json:
+        io.write_json(doc, args.json)
+    else:
+        print(f"{args.photo}: outline centre ({ellipse.center[0]:.2f}, {ellipse.center[1]:.2f}) "
+              f"px, axes {ellipse.axes[0]:.2f} x {ellipse.axes[1]:.2f} px; {len(r)} ridge points "
+              f"in {len(r.polylines)} polylines, median sigma {np.median(r.sigma):.2f} px")
+    return 0

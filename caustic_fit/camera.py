@@ -1,0 +1,235 @@
+"""Camera intrinsics and distortion: ChArUco calibration, camera.toml, undistortion.
+
+``calibrate(images, board)`` detects a ChArUco board in each photo with the OpenCV 5 API
+(``cv2.aruco.CharucoDetector``, ``board.matchImagePoints``) and runs
+``cv2.calibrateCamera``; it reports the RMS reprojection error and refuses (``RunError``,
+exit 1) above ``max_rms`` px. A ``Camera`` is written as TOML (``camera.toml``)::
+
+    [camera]
+    width = 1280            # px, the image size it was calibrated for
+    height = 960
+    fx = 1000.0             # px
+    fy = 1000.0
+    cx = 639.5              # px, the principal point (pixel centres at integers)
+    cy = 479.5
+    dist = [k1, k2, p1, p2, k3]   # OpenCV's distortion coefficients
+    rms_px = 0.12           # the calibration's RMS reprojection error
+
+or, when the file name ends in .yml/.yaml/.xml, as OpenCV FileStorage (``camera_matrix``,
+``distortion_coefficients``, ``image_width``, ``image_height``). Board specs are strings
+``charuco:squares_x=7,squares_y=5,square=30,marker=22,dict=DICT_5X5_100`` (square and
+marker lengths in mm).
+
+Failure: a malformed spec, file or image size raises ``InputError`` (exit 2); too few
+detected boards or an RMS above the threshold raise ``RunError`` (exit 1).
+"""
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from caustic_fit.io import InputError, RunError, parse_spec, write_atomic
+
+MAX_RMS_PX = 1.0  # default refusal threshold of the calibration
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """Intrinsics K (3 x 3), distortion (5,) and the image size (width, height) in px."""
+
+    K: np.ndarray
+    dist: np.ndarray
+    size: tuple
+    rms_px: float = float("nan")
+
+    def undistort(self, image, name="image"):
+        """The image as an ideal pinhole with the same K would see it (same size)."""
+        h, w = image.shape[:2]
+        if (w, h) != tuple(self.size):
+            raise InputError(f"{name}: {w} x {h} px, but the camera was calibrated for "
+                             f"{self.size[0]} x {self.size[1]} px")
+        m1, m2 = cv2.initUndistortRectifyMap(self.K, self.dist, None, self.K, (w, h),
+                                             cv2.CV_32FC1)
+        return cv2.remap(image, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+    def to_toml(self):
+        K, d = self.K, self.dist.ravel()
+        lines = ["[camera]", f"width = {int(self.size[0])}", f"height = {int(self.size[1])}",
+                 f"fx = {K[0, 0]!r}", f"fy = {K[1, 1]!r}", f"cx = {K[0, 2]!r}", f"cy = {K[1, 2]!r}",
+                 "dist = [" + ", ".join(repr(float(v)) for v in d) + "]"]
+        if math.isfinite(self.rms_px):
+            lines.append(f"rms_px = {self.rms_px!r}")
+        return "\n".join(lines) + "\n"
+
+
+def save_camera(camera, path):
+    """Write ``camera`` to ``path``: TOML, or OpenCV FileStorage for .yml/.yaml/.xml."""
+    path = Path(path)
+    if path.suffix.lower() in (".yml", ".yaml", ".xml"):
+        tmp = path.with_name("." + path.name + ".tmp" + path.suffix)
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
+        fs.write("image_width", int(camera.size[0]))
+        fs.write("image_height", int(camera.size[1]))
+        fs.write("camera_matrix", np.asarray(camera.K, np.float64))
+        fs.write("distortion_coefficients", np.asarray(camera.dist, np.float64).reshape(1, -1))
+        if math.isfinite(camera.rms_px):
+            fs.write("rms_px", float(camera.rms_px))
+        fs.release()
+        tmp.replace(path)
+        return
+    text = camera.to_toml()
+    write_atomic(path, lambda f: f.write(text.encode()))
+
+
+def load_camera(path):
+    """Read a camera.toml or an OpenCV FileStorage YAML/XML; ``InputError`` if unusable."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"camera {path}: no such file")
+    try:
+        if path.suffix.lower() in (".yml", ".yaml", ".xml"):
+            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+            K = fs.getNode("camera_matrix").mat()
+            d = fs.getNode("distortion_coefficients").mat()
+            w, h = fs.getNode("image_width").real(), fs.getNode("image_height").real()
+            rms = fs.getNode("rms_px").real() if not fs.getNode("rms_px").empty() else float("nan")
+            fs.release()
+            if K is None or d is None:
+                raise ValueError("camera_matrix or distortion_coefficients missing")
+        else:
+            t = tomllib.loads(path.read_text()).get("camera")
+            if t is None:
+                raise ValueError("no [camera] table")
+            K = np.array([[t["fx"], 0, t["cx"]], [0, t["fy"], t["cy"]], [0, 0, 1]], float)
+            d = np.array(t.get("dist", [0.0] * 5), float)
+            w, h, rms = t["width"], t["height"], float(t.get("rms_px", float("nan")))
+    except (KeyError, ValueError, TypeError, OSError, UnicodeDecodeError, cv2.error,
+            tomllib.TOMLDecodeError) as err:
+        raise InputError(f"camera {path}: {err}")
+    K, d = np.asarray(K, float), np.asarray(d, float).ravel()
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 \
+            or not np.all(np.isfinite(d)) or not (int(w) > 0 and int(h) > 0):
+        raise InputError(f"camera {path}: the intrinsics are not a valid camera")
+    return Camera(K, d, (int(w), int(h)), rms)
+
+
+_BOARD_KEYS = {"squares_x", "squares_y", "square", "marker", "dict"}
+
+
+def board_from_spec(text):
+    """``charuco:squares_x=7,squares_y=5,square=30,marker=22[,dict=DICT_5X5_100]`` -> board."""
+    text = str(text)
+    dict_name = "DICT_5X5_100"
+    parts = []
+    for item in text.split(":", 1)[-1].split(","):
+        if item.strip().lower().startswith("dict="):
+            dict_name = item.split("=", 1)[1].strip().upper()
+        else:
+            parts.append(item)
+    spec = parse_spec(text.split(":", 1)[0] + ":" + ",".join(parts))
+    if spec.pop("kind") != "charuco":
+        raise InputError(f"board {text!r}: expected charuco:squares_x=..,squares_y=..,square=..,marker=..")
+    unknown = set(spec) - _BOARD_KEYS
+    missing = {"squares_x", "squares_y", "square", "marker"} - set(spec)
+    if unknown or missing:
+        raise InputError(f"board {text!r}: " + (f"unknown key {', '.join(sorted(unknown))}" if unknown
+                                                else f"missing {', '.join(sorted(missing))}"))
+    nx, ny = int(spec["squares_x"]), int(spec["squares_y"])
+    if nx < 3 or ny < 3 or nx != spec["squares_x"] or ny != spec["squares_y"]:
+        raise InputError(f"board {text!r}: squares_x and squares_y must be whole numbers >= 3")
+    if not 0 < spec["marker"] < spec["square"]:
+        raise InputError(f"board {text!r}: need 0 < marker < square")
+    if not hasattr(cv2.aruco, dict_name):
+        raise InputError(f"board {text!r}: unknown ArUco dictionary {dict_name}")
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dict_name))
+    return cv2.aruco.CharucoBoard((nx, ny), spec["square"], spec["marker"], dictionary)
+
+
+def detect(board, gray):
+    """ChArUco corners of one 8-bit image: (object points (k, 3), image points (k, 2)) or None."""
+    det = cv2.aruco.CharucoDetector(board)
+    corners, ids, _, _ = det.detectBoard(gray)
+    if ids is None or len(ids) < 6:
+        return None
+    obj, img = board.matchImagePoints(corners, ids)
+    if obj is None or len(obj) < 6:
+        return None
+    return obj.reshape(-1, 3).astype(np.float32), img.reshape(-1, 2).astype(np.float32)
+
+
+def calibrate(images, board, max_rms=MAX_RMS_PX, names=None):
+    """Calibrate intrinsics and distortion from ChArUco board photos.
+
+    Arguments:
+        images: list of (H, W) uint8 grey images, all the same size.
+        board: a ``cv2.aruco.CharucoBoard``. max_rms: refusal threshold, px.
+
+    Returns:
+        ``Camera`` with ``rms_px``, the RMS reprojection error over all corners.
+
+    Raises:
+        InputError: images of different sizes. RunError: fewer than 3 usable views, or RMS
+            above ``max_rms``.
+    """
+    names = names or [f"image {i}" for i in range(len(images))]
+    sizes = {im.shape[:2] for im in images}
+    if len(sizes) != 1:
+        raise InputError(f"board photos of different sizes: {sorted(sizes)}")
+    h, w = images[0].shape[:2]
+    objs, imgs = [], []
+    for im in images:
+        found = detect(board, im)
+        if found is not None:
+            objs.append(found[0])
+            imgs.append(found[1])
+    if len(objs) < 3:
+        raise RunError(f"the board was found in {len(objs)} of {len(images)} photos; at least "
+                       "3 views are needed")
+    rms, K, dist, _, _ = cv2.calibrateCamera(objs, imgs, (w, h), None, None)
+    if not rms <= max_rms:
+        raise RunError(f"calibration RMS reprojection error {rms:.3f} px exceeds {max_rms} px")
+    return Camera(K, dist.ravel(), (w, h), float(rms))
+
+
+def add_command(sub):
+    """Add ``caustic-fit calibrate BOARD_PHOTOS... --board SPEC -o camera.toml``."""
+    p = sub.add_parser(
+        "calibrate", help="calibrate a camera from ChArUco board photos",
+        description="Intrinsics and distortion from photos of a ChArUco board (OpenCV 5); "
+        "refuses (exit 1) when the RMS reprojection error is above --max-rms.")
+    p.add_argument("photos", nargs="+", metavar="BOARD_PHOTO")
+    p.add_argument("--board", required=True, metavar="SPEC",
+                   help="charuco:squares_x=7,squares_y=5,square=30,marker=22[,dict=DICT_5X5_100]")
+    p.add_argument("-o", "--output", required=True, metavar="camera.toml",
+                   help="camera file (.toml, or .yml/.yaml/.xml for OpenCV FileStorage)")
+    p.add_argument("--max-rms", type=float, default=MAX_RMS_PX, metavar="PX")
+    p.add_argument("--json", metavar="PATH", help="write the result as JSON ('-': stdout)")
+    p.set_defaults(func=run_calibrate)
+
+
+def run_calibrate(args):
+    """Run ``caustic-fit calibrate``; returns the exit code."""
+    from caustic_fit import imageio, io
+
+    board = board_from_spec(args.board)
+    images = []
+    for path in args.photos:
+        code = imageio.decode(path)
+        if code.ndim == 3:
+            code = cv2.cvtColor(code, cv2.COLOR_BGR2GRAY)
+        if code.dtype != np.uint8:
+            code = cv2.normalize(code, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+        images.append(code)
+    cam = calibrate(images, board, args.max_rms, names=args.photos)
+    save_camera(cam, args.output)
+    doc = {"rms_px": cam.rms_px, "K": cam.K.tolist(), "dist": cam.dist.tolist(),
+           "width": cam.size[0], "height": cam.size[1], "camera": str(args.output)}
+    if args.json:
+        io.write_json(doc, args.json)
+    print(f"{args.output}: RMS reprojection error {cam.rms_px:.3f} px, fx {cam.K[0, 0]:.2f}, "
+          f"fy {cam.K[1, 1]:.2f} px")
+    return 0

@@ -1,0 +1,438 @@
+"""The outline of the caustic plane in a photo, and the map from pixels to the cavity frame.
+
+The caustic plane (the cup floor or the liquid surface) meets the wall along a closed
+curve; its image is (close to) an ellipse. ``find_outline`` finds it robustly:
+
+1. Canny edges of the (square-root compressed, lightly blurred) luminance on a copy
+   reduced to at most ``WORK_PX`` px, with their gradient directions.
+2. Sequential RANSAC of ellipses: exact conics through 5 random edge points, scored by
+   angular coverage (the share of 72 sectors of the ellipse that hold an inlier edge: an
+   outline is long, a glint or a shadow arc is short); inliers are edge points within
+   ``tol`` px (Sampson distance) whose gradient is within 30 degrees of the ellipse's
+   normal. The best ellipse is refitted to its inliers, removed, and the search repeated.
+3. Choice among the candidates, without mistaking the rim for the plane: the rim is the
+   largest well-covered ellipse; the plane's outline is the smallest candidate of the same
+   shape (axis ratio within 0.08) whose centre is displaced from the rim's only along the
+   rim's minor axis and by at most 0.03 a + 2.5 a sin(tilt) (the image of the same wall
+   curve lower down; sin(tilt) = sqrt(1 - (b/a)^2) for a circular cavity, so a top-down
+   view allows none). In a top-down orthographic view the plane's outline is the inner
+   edge of the rim band.
+4. Subpixel refinement on the full image: along 720 normals the strongest gradient within
+   a few px, a parabola through it, and a least-squares ellipse with outlier rejection.
+
+``plane_map`` turns the outline and the cavity spec into ``PlaneMap``: an affine map (a
+top-down or distant view) or, with a calibrated camera, the plane's homography.
+
+Angles of image ellipses follow OpenCV: ``angle_deg`` is the direction of the major axis
+``a``, measured from +u toward +v. Failure: ``RunError`` when no outline is found (exit
+1), ``InputError`` for a malformed ``--outline`` (exit 2).
+"""
+
+import dataclasses
+import math
+
+import cv2
+import numpy as np
+
+from caustic_fit.io import InputError, RunError
+
+WORK_PX = 800  # the longest side of the copy the RANSAC search runs on
+SECTORS = 72
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageEllipse:
+    """An ellipse in pixels: centre (u, v), semi-axes a >= b, major-axis angle (deg, OpenCV)."""
+
+    center: tuple
+    axes: tuple
+    angle_deg: float
+
+    @classmethod
+    def make(cls, center, axes, angle_deg):
+        a, b = float(axes[0]), float(axes[1])
+        ang = float(angle_deg)
+        if b > a:
+            a, b, ang = b, a, ang + 90.0
+        return cls((float(center[0]), float(center[1])), (a, b), (ang + 90.0) % 180.0 - 90.0)
+
+    @classmethod
+    def from_cv(cls, box):
+        (cu, cv), (w, h), ang = box
+        return cls.make((cu, cv), (w / 2, h / 2), ang)
+
+    def to_dict(self):
+        return {"center_px": list(self.center), "axes_px": list(self.axes),
+                "angle_deg": self.angle_deg}
+
+    def local(self, uv):
+        """(..., 2) pixels -> coordinates along the major and minor axes, unscaled."""
+        t = math.radians(self.angle_deg)
+        du = np.asarray(uv)[..., 0] - self.center[0]
+        dv = np.asarray(uv)[..., 1] - self.center[1]
+        return du * math.cos(t) + dv * math.sin(t), -du * math.sin(t) + dv * math.cos(t)
+
+    def gauge(self, uv):
+        """sqrt((x/a)^2 + (y/b)^2): < 1 inside, 1 on the ellipse."""
+        x, y = self.local(uv)
+        return np.hypot(x / self.axes[0], y / self.axes[1])
+
+    def points(self, n=720):
+        """(n, 2) pixels on the ellipse and (n, 2) unit outward normals."""
+        s = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        a, b = self.axes
+        t = math.radians(self.angle_deg)
+        c, sn = math.cos(t), math.sin(t)
+        x, y = a * np.cos(s), b * np.sin(s)
+        nx, ny = np.cos(s) / a, np.sin(s) / b
+        nn = np.hypot(nx, ny)
+        p = np.stack([self.center[0] + x * c - y * sn, self.center[1] + x * sn + y * c], 1)
+        n_ = np.stack([(nx * c - ny * sn) / nn, (nx * sn + ny * c) / nn], 1)
+        return p, n_
+
+    def mask(self, shape, shrink_px=0.0):
+        """(H, W) bool: inside the ellipse shrunk by ``shrink_px`` (the wall band)."""
+        a, b = self.axes[0] - shrink_px, self.axes[1] - shrink_px
+        out = np.zeros(shape, np.uint8)
+        if a > 0 and b > 0:
+            cv2.ellipse(out, ((self.center[0], self.center[1]), (2 * a, 2 * b), self.angle_deg),
+                        1, -1)
+        return out.astype(bool)
+
+
+def parse_outline(text):
+    """``"cx,cy,a,b,angle_deg"`` (pixels, degrees) -> ``ImageEllipse``; ``InputError`` if bad."""
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        vals = []
+    if len(vals) != 5 or not all(math.isfinite(v) for v in vals):
+        raise InputError(f"--outline {text!r}: expected cx,cy,a,b,angle_deg (five numbers)")
+    if vals[2] <= 0 or vals[3] <= 0:
+        raise InputError(f"--outline {text!r}: the semi-axes a and b must be > 0")
+    return ImageEllipse.make(vals[:2], vals[2:4], vals[4])
+
+
+def _conic_params(C):
+    """General conic (A..F) -> ImageEllipse or None when it is no real ellipse."""
+    A, B, Cc, D, E, F = C
+    den = B * B - 4 * A * Cc
+    if den >= 0:
+        return None
+    u0 = (2 * Cc * D - B * E) / den
+    v0 = (2 * A * E - B * D) / den
+    M = np.array([[A, B / 2], [B / 2, Cc]])
+    val = A * u0 * u0 + B * u0 * v0 + Cc * v0 * v0 + D * u0 + E * v0 + F
+    w, V = np.linalg.eigh(M)
+    if val == 0 or np.any(-val / w <= 0):
+        return None
+    ax = np.sqrt(-val / w)  # semi-axes along eigenvectors
+    k = int(np.argmax(ax))
+    ang = math.degrees(math.atan2(V[1, k], V[0, k]))
+    return ImageEllipse.make((u0, v0), (ax[k], ax[1 - k]), ang)
+
+
+def _edges(lum):
+    """Canny edges of a luminance image: (k, 2) pixel coords and (k, 2) unit gradients."""
+    g = np.sqrt(np.clip(lum / max(float(np.percentile(lum, 99.5)), 1e-12), 0, 1))
+    g = cv2.GaussianBlur((g * 255).astype(np.float32), (0, 0), 1.5)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    mag = cv2.magnitude(gx, gy)
+    hi = max(float(np.percentile(mag, 92)), 1e-3)
+    edges = cv2.Canny(gx.astype(np.int16), gy.astype(np.int16), 0.4 * hi, hi, L2gradient=True)
+    r, c = np.nonzero(edges)
+    m = mag[r, c][:, None]
+    return np.stack([c, r], 1).astype(np.float64), np.stack([gx[r, c], gy[r, c]], 1) / m
+
+
+def _support(ell, pts, grad, tol):
+    """Inlier mask of edge points for an ellipse, and its angular coverage in [0, 1]."""
+    x, y = ell.local(pts)
+    a, b = ell.axes
+    f = (x / a) ** 2 + (y / b) ** 2 - 1
+    gxn, gyn = 2 * x / a ** 2, 2 * y / b ** 2
+    gn = np.hypot(gxn, gyn)
+    dist = np.abs(f) / np.maximum(gn, 1e-12)  # Sampson (first-order geometric) distance
+    t = math.radians(ell.angle_deg)
+    nu = (gxn * math.cos(t) - gyn * math.sin(t)) / np.maximum(gn, 1e-12)
+    nv = (gxn * math.sin(t) + gyn * math.cos(t)) / np.maximum(gn, 1e-12)
+    aligned = np.abs(nu * grad[:, 0] + nv * grad[:, 1]) > 0.866
+    inl = (dist < tol) & aligned
+    sec = ((np.arctan2(y[inl] / b, x[inl] / a) + np.pi) / (2 * np.pi) * SECTORS).astype(int)
+    return inl, len(np.unique(np.clip(sec, 0, SECTORS - 1))) / SECTORS
+
+
+def _batch_ellipses(q):
+    """Exact conics through 5 points each, q (K, 5, 2) -> arrays (u0, v0, a, b, t) (K,),
+    NaN where the conic is no real ellipse."""
+    x, y = q[..., 0], q[..., 1]
+    D = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], -1)
+    C = np.linalg.svd(D)[2][:, -1]  # (K, 6)
+    A, B, Cc, Dd, E, F = C.T
+    den = B * B - 4 * A * Cc
+    with np.errstate(all="ignore"):
+        u0 = (2 * Cc * Dd - B * E) / den
+        v0 = (2 * A * E - B * Dd) / den
+        val = A * u0 * u0 + B * u0 * v0 + Cc * v0 * v0 + Dd * u0 + E * v0 + F
+        tr, det = A + Cc, A * Cc - B * B / 4
+        disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
+        w1, w2 = tr / 2 - disc, tr / 2 + disc  # eigenvalues, w1 <= w2
+        a = np.sqrt(-val / w1)  # the smaller |eigenvalue| gives the major axis when val < 0
+        b = np.sqrt(-val / w2)
+        swap = np.abs(w1) > np.abs(w2)
+        a, b = np.where(swap, b, a), np.where(swap, a, b)
+        wa = np.where(swap, w2, w1)  # eigenvalue of the major axis
+        t = np.arctan2(wa - A, B / 2)  # eigenvector (B/2, wa - A)
+        bad = (den >= 0) | ~np.isfinite(a) | ~np.isfinite(b)
+    return [np.where(bad, np.nan, z) for z in (u0, v0, a, b, t)]
+
+
+def _batch_score(params, pts, grad, tol):
+    """Saturated coverage of K ellipses by edge points: sum over 72 sectors of
+    min(count, cap) / (72 cap), cap the count a fully supported sector would hold."""
+    u0, v0, a, b, t = (z[:, None] for z in params)
+    du, dv = pts[None, :, 0] - u0, pts[None, :, 1] - v0
+    c, s = np.cos(t), np.sin(t)
+    x, y = du * c + dv * s, -du * s + dv * c
+    gx, gy = 2 * x / a ** 2, 2 * y / b ** 2
+    gn = np.maximum(np.hypot(gx, gy), 1e-12)
+    dist = np.abs((x / a) ** 2 + (y / b) ** 2 - 1) / gn
+    nu, nv = (gx * c - gy * s) / gn, (gx * s + gy * c) / gn
+    inl = (dist < tol) & (np.abs(nu * grad[None, :, 0] + nv * grad[None, :, 1]) > 0.866)
+    sec = ((np.arctan2(y / b, x / a) + np.pi) * (SECTORS / (2 * np.pi))).astype(np.int64)
+    sec = np.clip(sec, 0, SECTORS - 1) + SECTORS * np.arange(len(u0))[:, None]
+    counts = np.bincount(sec[inl], minlength=SECTORS * len(u0)).reshape(len(u0), SECTORS)
+    # edge density: points per px of perimeter in the subsample
+    per = np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))[:, 0]
+    cap = np.maximum(per / SECTORS * _DENSITY[0], 1.0)
+    return np.minimum(counts, cap[:, None]).sum(1) / (SECTORS * cap)
+
+
+_DENSITY = [1.0]  # subsampled edge points per edge pixel (set per call)
+
+
+def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_coverage=0.25):
+    """Sequential RANSAC ellipses of a (reduced) image's edges (module docstring, step 2).
+
+    Returns:
+        list of (ImageEllipse, coverage), best first per round.
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    pts, grad = _edges(lum)
+    H, W = lum.shape
+    out = []
+    for _ in range(rounds):
+        if len(pts) < 20:
+            break
+        # score on a subsample: the coverage needs a couple of thousand points, not all
+        sub = rng.choice(len(pts), min(len(pts), 2000), replace=False)
+        sp, sg = pts[sub], grad[sub]
+        _DENSITY[0] = len(sub) / len(pts)
+        params = _batch_ellipses(pts[rng.integers(0, len(pts), (iterations, 5))])
+        u0, v0, a, b, t = params
+        with np.errstate(invalid="ignore"):
+            ok = ((b > 0.05 * min(H, W)) & (a < 0.9 * max(H, W)) & (b / a > 0.2)
+                  & (u0 >= 0) & (u0 < W) & (v0 >= 0) & (v0 < H))
+        if not ok.any():
+            break
+        params = [z[ok] for z in params]
+        score = np.concatenate([_batch_score([z[i:i + 100] for z in params], sp, sg, 2 * tol)
+                                for i in range(0, len(params[0]), 100)])
+        k = int(np.argmax(score))
+        best = ImageEllipse.make((params[0][k], params[1][k]), (params[2][k], params[3][k]),
+                                 math.degrees(params[4][k]))
+        # refit to the inliers, tightening onto one edge (a rim has two, close together)
+        for tl in (2 * tol, tol, tol):
+            inl, _ = _support(best, pts, grad, tl)
+            if inl.sum() < 6:
+                break
+            best = ImageEllipse.from_cv(cv2.fitEllipse(pts[inl].astype(np.float32)))
+        _, cov = _support(best, pts, grad, tol)
+        if cov < min_coverage:
+            break
+        out.append((best, cov))
+        x, y = best.local(pts)
+        near = np.abs(np.hypot(x / best.axes[0], y / best.axes[1]) - 1) * best.axes[1] < 2 * tol
+        pts, grad = pts[~near], grad[~near]
+    return out
+
+
+def choose_plane(cands, cavity_aspect=1.0):
+    """The plane's outline among RANSAC candidates (module docstring, step 3)."""
+    if not cands:
+        return None
+    good = [(e, c) for e, c in cands if c >= 0.5] or cands
+    rim = max(good, key=lambda ec: ec[0].axes[0] * ec[0].axes[1])[0]
+    a, b = rim.axes
+    sin_tilt = math.sqrt(max(0.0, 1 - min(1.0, (b / a) / cavity_aspect) ** 2))
+    t = math.radians(rim.angle_deg + 90)  # the rim's minor-axis direction
+    pick = rim
+    for e, cov in cands:
+        if e is rim or cov < 0.3:
+            continue
+        size = math.sqrt(e.axes[0] * e.axes[1] / (a * b))
+        if not 0.45 <= size < 1.0 or abs(e.axes[1] / e.axes[0] - b / a) > 0.08:
+            continue
+        du, dv = e.center[0] - rim.center[0], e.center[1] - rim.center[1]
+        off = math.hypot(du, dv)
+        if off > 0.03 * a + 2.5 * a * sin_tilt:
+            continue
+        if off > 0.03 * a and abs(du * math.cos(t) + dv * math.sin(t)) < 0.9 * off:
+            continue  # displaced, but not along the minor axis: no image of the same curve
+        if e.axes[0] * e.axes[1] < pick.axes[0] * pick.axes[1]:
+            pick = e
+    return pick
+
+
+def refine(lum, ell, half_px=None, n=720):
+    """Subpixel outline: strongest gradient along ``n`` normals, then a robust ellipse fit.
+
+    Arguments:
+        lum: (H, W) float32 luminance. ell: the starting ``ImageEllipse``.
+        half_px: half-length of the search along each normal (px).
+
+    Returns:
+        The refined ``ImageEllipse`` (``ell`` itself when too few normals give an edge).
+    """
+    half = half_px or max(3.0, 0.012 * ell.axes[0])
+    # linear light: the blurred step's steepest point is the edge itself (a compressed
+    # image would move it toward the dark side)
+    g = cv2.GaussianBlur(np.asarray(lum, np.float32), (0, 0), 0.7)
+    p, nrm = ell.points(n)
+    step = 0.25
+    t = np.arange(-half, half + step / 2, step)
+    q = p[:, None, :] + t[None, :, None] * nrm[:, None, :]
+    prof = cv2.remap(g, q[..., 0].astype(np.float32), q[..., 1].astype(np.float32),
+                     cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    d = np.abs(np.gradient(prof, step, axis=1))
+    k = np.clip(np.argmax(d, axis=1), 1, len(t) - 2)
+    rows = np.arange(n)
+    a_, b_, c_ = d[rows, k - 1], d[rows, k], d[rows, k + 1]
+    den = a_ - 2 * b_ + c_
+    frac = np.where(den < 0, 0.5 * (a_ - c_) / np.where(den < 0, den, -1), 0.0)
+    off = t[k] + np.clip(frac, -1, 1) * step
+    strong = b_ > 0.25 * np.median(b_[b_ > 0]) if np.any(b_ > 0) else np.zeros(n, bool)
+    pts = p + off[:, None] * nrm
+    keep = strong & (k > 1) & (k < len(t) - 2)
+    cur = ell
+    for _ in range(3):
+        if keep.sum() < 20:
+            return cur
+        cur = ImageEllipse.from_cv(cv2.fitEllipseDirect(pts[keep].astype(np.float32)))
+        x, y = cur.local(pts)
+        res = (np.hypot(x / cur.axes[0], y / cur.axes[1]) - 1) * cur.axes[1]
+        mad = 1.4826 * np.median(np.abs(res[keep])) + 1e-3
+        keep = strong & (np.abs(res) < max(3 * mad, 0.3)) & (k > 1) & (k < len(t) - 2)
+    return cur
+
+
+def find_outline(lum, cavity_aspect=1.0, rng=None):
+    """Find the caustic plane's outline in a luminance image (module docstring).
+
+    Arguments:
+        lum: (H, W) float32 linear luminance.
+        cavity_aspect: minor / major axis of the cavity's footprint (1 for a circle).
+
+    Returns:
+        ``ImageEllipse`` in pixels of ``lum``.
+
+    Raises:
+        RunError: no ellipse with enough edge support (no cup in the photo).
+    """
+    H, W = lum.shape
+    f = min(1.0, WORK_PX / max(H, W))
+    small = cv2.resize(lum, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1 else lum
+    cands = ransac_candidates(small, rng=rng)
+    pick = choose_plane(cands, cavity_aspect)
+    if pick is None:
+        raise RunError("no outline of a cup floor or liquid surface found (no ellipse has "
+                       "edges along 30% of its length); give it with --outline cx,cy,a,b,angle")
+    if f < 1:
+        pick = ImageEllipse.make(((pick.center[0] + 0.5) / f - 0.5, (pick.center[1] + 0.5) / f - 0.5),
+                                 (pick.axes[0] / f, pick.axes[1] / f), pick.angle_deg)
+    return refine(lum, refine(lum, pick, half_px=max(3.0, 2.5 / f)))
+
+
+# ---------------------------------------------------------------------------------------
+# Pixels <-> cavity frame
+# ---------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class PlaneMap:
+    """Map between pixels (u, v) and the cavity frame (x, y) of the caustic plane.
+
+    ``H`` (3 x 3) sends (x, y, 1) to (u, v, 1) up to scale; affine when its last row is
+    (0, 0, 1). ``kind`` is "affine" or "homography".
+    """
+
+    H: np.ndarray
+    kind: str
+
+    def to_image(self, xy):
+        """(..., 2) cavity-frame points -> (..., 2) pixels."""
+        xy = np.asarray(xy, float)
+        h = xy @ self.H[:, :2].T + self.H[:, 2]
+        return h[..., :2] / h[..., 2:]
+
+    def to_plane(self, uv):
+        """(..., 2) pixels -> (..., 2) cavity-frame points."""
+        Hi = np.linalg.inv(self.H)
+        uv = np.asarray(uv, float)
+        h = uv @ Hi[:, :2].T + Hi[:, 2]
+        return h[..., :2] / h[..., 2:]
+
+
+def footprint_ellipse(wall):
+    """The wall's footprint as (cx, cy, A, B, psi): centre, semi-axes A >= B, angle (rad, CCW)."""
+    import jax.numpy as jnp
+
+    theta = np.linspace(-np.pi, np.pi, 720, endpoint=False)
+    p = np.asarray(wall.point(jnp.asarray(theta)), float)
+    (cx, cy), (w, h), ang = cv2.fitEllipse(p.astype(np.float32))
+    A, B, psi = w / 2, h / 2, math.radians(ang)
+    if B > A:
+        A, B, psi = B, A, psi + math.pi / 2
+    return cx, cy, A, B, psi
+
+
+def plane_map(ellipse, wall):
+    """Affine map from the cavity frame to pixels that sends the footprint onto ``ellipse``.
+
+    The footprint's axes go to the image ellipse's axes (x toward +u, y toward -v, no
+    mirror); for a circle, whose rotation the outline cannot tell, the map is the pure
+    stretch along the image ellipse's axes (cavity x along +u for a top-down view).
+
+    Raises:
+        InputError: the cavity spec does not fit the outline (its axis ratio is off by more
+            than 25%).
+    """
+    cx, cy, A, B, psi = footprint_ellipse(wall)
+    a, b = ellipse.axes
+    # image ellipse in the flipped frame (u, -v): angles counter-clockwise
+    phi = -math.radians(ellipse.angle_deg)
+    Rphi = np.array([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])
+    if abs(A - B) <= 1e-3 * A:
+        M = Rphi @ np.diag([a, b]) @ Rphi.T / A
+    else:
+        ratio_img, ratio_cav = b / a, B / A
+        if abs(ratio_img - ratio_cav) > 0.25 * ratio_cav and ratio_img > 0.95:
+            raise InputError(
+                f"the cavity's axis ratio {ratio_cav:.3f} does not fit the outline's "
+                f"{ratio_img:.3f} in a top-down view")
+        Rpsi = np.array([[math.cos(psi), -math.sin(psi)], [math.sin(psi), math.cos(psi)]])
+        best = None
+        for sgn in (1, -1):  # the 180-degree ambiguity of an ellipse's axis
+            M = Rphi @ np.diag([sgn * a, sgn * b]) @ np.diag([1 / A, 1 / B]) @ Rpsi.T
+            score = np.trace(M)
+            if best is None or score > best[0]:
+                best = (score, M)
+        M = best[1]
+    F = np.diag([1.0, -1.0])  # (u, -v) -> (u, v)
+    L = F @ M
+    t = np.array(ellipse.center) - L @ np.array([cx, cy])
+    H = np.eye(3)
+    H[:2, :2], H[:2, 2] = L, t
+    return PlaneMap(H, "affine")
