@@ -187,9 +187,10 @@ def _fit_profiles(image, p, n, width, polylines, correct_bias, symmetric_ratio):
     """
     N = len(p)
     tau = np.linspace(-1.0, 1.0, 33)[None, :] * width[:, None]  # (N, T), per-point window
-    q = p[:, None, :] + tau[..., None] * n[:, None, :]
-    prof = cv2.remap(image, q[..., 0].astype(np.float32), q[..., 1].astype(np.float32),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT).astype(np.float64)
+    q = (p[:, None, :] + tau[..., None] * n[:, None, :]).astype(np.float32)
+    prof = np.concatenate([  # remap takes fewer than 32767 rows at a time
+        cv2.remap(image, q[i:i + 30000, :, 0], q[i:i + 30000, :, 1], cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_REFLECT) for i in range(0, N, 30000)]).astype(np.float64)
     sig_grid = np.geomspace(0.35, 4.0, 12)  # px
     shifts = np.linspace(-0.8, 0.8, 9)  # px: where the maximum may sit around the Steger point
     S, D = np.meshgrid(sig_grid, shifts, indexing="ij")

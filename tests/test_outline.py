@@ -1,0 +1,46 @@
+"""Outline of the caustic plane on top-down renders, against the render's sidecar truth."""
+
+import numpy as np
+import pytest
+
+from caustic_fit import outline, render, truth
+from caustic_fit.imageio import to_luminance
+from caustic_fit.io import InputError
+
+
+@pytest.fixture(scope="module")
+def sun_render():
+    scene = render.load_scene(render.scene_path("sun"))
+    res = render.render(scene, rays=4_000_000)
+    return to_luminance(res.image, gamma=scene.sensor["gamma"]), truth.sidecar(scene, res)
+
+
+def test_top_down_outline_matches_truth(sun_render):
+    """Centre within 0.3 px and axes within 0.2% (acceptance): the rim band's outer edge
+    and the disc of direct light are both candidates and must not be taken."""
+    lum, doc = sun_render
+    e = outline.find_outline(lum)
+    t = doc["outline"]["plane"]["ellipse"]
+    print(e, t)
+    assert np.hypot(*(np.array(e.center) - t["center_px"])) <= 0.3
+    assert np.all(np.abs(np.array(e.axes) / np.array(t["semi_axes_px"]) - 1) <= 0.002)
+
+
+@pytest.mark.parametrize("text,message", [("1,2,3", "five numbers"), ("1,2,-3,4,0", "must be > 0"),
+                                          ("a,b,c,d,e", "five numbers")])
+def test_parse_outline_errors(text, message):
+    with pytest.raises(InputError, match=message):
+        outline.parse_outline(text)
+
+
+def test_plane_map_sends_the_footprint_onto_the_outline():
+    from caustic_fit.io import wall_from_spec
+
+    e = outline.ImageEllipse.make((300, 200), (160, 120), 30)
+    m = outline.plane_map(e, wall_from_spec("ellipse:a=40,b=30,angle_deg=-30"))
+    th = np.linspace(0, 2 * np.pi, 50)
+    R = np.radians(-30)
+    xy = np.stack([40 * np.cos(th) * np.cos(R) - 30 * np.sin(th) * np.sin(R),
+                   40 * np.cos(th) * np.sin(R) + 30 * np.sin(th) * np.cos(R)], 1)
+    np.testing.assert_allclose(e.gauge(m.to_image(xy)), 1, atol=2e-3)
+    np.testing.assert_allclose(m.to_plane(m.to_image(xy)), xy, atol=1e-9)
