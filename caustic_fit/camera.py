@@ -59,10 +59,11 @@ class Camera:
     def to_toml(self):
         K, d = self.K, self.dist.ravel()
         lines = ["[camera]", f"width = {int(self.size[0])}", f"height = {int(self.size[1])}",
-                 f"fx = {K[0, 0]!r}", f"fy = {K[1, 1]!r}", f"cx = {K[0, 2]!r}", f"cy = {K[1, 2]!r}",
+                 f"fx = {float(K[0, 0])!r}", f"fy = {float(K[1, 1])!r}",
+                 f"cx = {float(K[0, 2])!r}", f"cy = {float(K[1, 2])!r}",
                  "dist = [" + ", ".join(repr(float(v)) for v in d) + "]"]
         if math.isfinite(self.rms_px):
-            lines.append(f"rms_px = {self.rms_px!r}")
+            lines.append(f"rms_px = {float(self.rms_px)!r}")
         return "\n".join(lines) + "\n"
 
 
