@@ -6,7 +6,9 @@ traces the rays at theta1 - eps, theta1 and theta1 + eps and intersects the two 
 lines of each bounce; single-threaded numpy, float64, vectorised over rays.
 
 Prints points/s (float64, after warm-up, best of several runs) for circle, ellipse and
-Fourier walls at 1, 3 and 6 bounces, and the ratio. Run:
+Fourier walls at 1, 3 and 6 bounces, and the ratio. "jax job" is that same job (the
+caustic points and the drawn mask, what the numpy code computes); "jax all" is the whole
+Caustic result (hits, directions, chords and lambdas as well). Run:
 
     python benchmarks/bench_caustic.py [--quick]
 """
@@ -15,6 +17,7 @@ import argparse
 import os
 import time
 
+import equinox as eqx
 import numpy as np
 
 import caustic_fit as cf
@@ -105,6 +108,13 @@ def np_caustic(kind, source, theta1, bounces, eps=1e-6):
 
 # --- timing ------------------------------------------------------------------------------
 
+@eqx.filter_jit
+def job(wall, source, theta1, bounces):
+    """The benchmark's job: the caustic points and the drawn mask (XLA drops the rest)."""
+    result = cf.caustics(wall, source, theta1, bounces)
+    return result.points, result.drawn
+
+
 def best_rate(fn, points, repeats):
     fn()
     best = np.inf
@@ -128,17 +138,19 @@ def main():
     src = cf.Source.point(*source)
     print(f"caustic throughput, float64, {os.cpu_count()} cores, jax {jax.__version__} "
           f"on {jax.devices()[0].platform}")
-    print(f"{'wall':8} {'N':>2} {'jax points/s':>14} {'numpy points/s':>15} {'ratio':>7}"
-          f" {'max |dE|/R':>11}")
+    print(f"{'wall':8} {'N':>2} {'jax job':>10} {'jax all':>10} {'numpy':>10} {'ratio':>7}"
+          f" {'max |dE|/R':>11}   (points/s)")
     for name, wall in walls.items():
         for n in (1, 3, 6):
             m_jax = 2**16 if args.quick else (2**20 if name != "fourier" else 2**17)
             m_np = 2**14 if args.quick else 2**16
             th_jax = jax.numpy.asarray(theta_grid(m_jax))
             th_np = theta_grid(m_np)
-            jax_rate = best_rate(
-                lambda: jax.block_until_ready(cf.caustics(wall, src, th_jax, n).points),
-                m_jax * n, 3 if args.quick else 7)
+            repeats = 3 if args.quick else 11
+            jax_rate = best_rate(lambda: jax.block_until_ready(job(wall, src, th_jax, n)),
+                                 m_jax * n, repeats)
+            all_rate = best_rate(lambda: jax.block_until_ready(cf.caustics(wall, src, th_jax, n)),
+                                 m_jax * n, repeats)
             np_rate = best_rate(lambda: np_caustic(name, source, th_np, n), m_np * n,
                                 1 if args.quick else 3)
             # The two must compute the same thing: compare on the numpy grid.
@@ -146,7 +158,7 @@ def main():
             want, drawn = np_caustic(name, source, th_np, n)
             both = np.asarray(got.drawn) & drawn
             err = np.abs(np.asarray(got.points)[both] - want[both]).max() / 10.0
-            print(f"{name:8} {n:>2} {jax_rate:>14.3g} {np_rate:>15.3g} "
+            print(f"{name:8} {n:>2} {jax_rate:>10.3g} {all_rate:>10.3g} {np_rate:>10.3g} "
                   f"{jax_rate / np_rate:>6.1f}x {err:>11.1e}")
 
 

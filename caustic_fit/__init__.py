@@ -4,6 +4,7 @@ The model and the fit run in float64; x64 is switched on here, once, at import o
 package, before any array is made. Compiled programs go to JAX's persistent cache in a
 user cache folder (``$CAUSTIC_FIT_CACHE``, else ``$XDG_CACHE_HOME/caustic-fit/jax``,
 else ``~/.cache/caustic-fit/jax``), so a second run of the command skips compilation.
+JAX gets one CPU device per core (``$CAUSTIC_FIT_CPU_DEVICES`` overrides, up to 8).
 """
 
 import os
@@ -19,7 +20,21 @@ def _cache_dir():
     return base / "caustic-fit" / "jax"
 
 
+def _cpu_devices():
+    if os.environ.get("CAUSTIC_FIT_CPU_DEVICES"):
+        return int(os.environ["CAUSTIC_FIT_CPU_DEVICES"])
+    return min(os.cpu_count() or 1, 8)
+
+
 jax.config.update("jax_enable_x64", True)
+# One XLA CPU device per core: ``caustics`` shards large ray batches over them (XLA runs
+# the chunked ray loop on one core otherwise). Possible only before JAX has started its
+# backends; if it already has, everything still works on one device.
+if jax.config.jax_num_cpu_devices == -1:
+    try:
+        jax.config.update("jax_num_cpu_devices", _cpu_devices())
+    except RuntimeError:
+        pass
 if jax.config.jax_compilation_cache_dir is None:
     jax.config.update("jax_compilation_cache_dir", str(_cache_dir()))
     # Without these two, JAX caches only programs that took over a second to compile.

@@ -131,9 +131,9 @@ def _lambda_coddington(wall, source, theta1, bounces):
 
 # Rays are traced in chunks of this many: every intermediate of a chunk stays in cache.
 # XLA on the CPU writes each of its ~60 fused loops out to memory, so on large arrays
-# the work is memory-bound, and 512 measured about 3x faster than unchunked
+# the work is memory-bound; 1024 measured about 3x faster than unchunked
 # (benchmarks/bench_caustic.py prints the throughput).
-CHUNK = 512
+CHUNK = 1024
 
 
 @eqx.filter_jit
@@ -165,11 +165,13 @@ def caustics(wall, source, theta1, bounces, reflectivity=1.0, method="autodiff")
         raise ValueError(f"theta1 must be one-dimensional, got shape {theta1.shape}")
     rays = functools.partial(_rays, wall, source, bounces=bounces, method=method)
     m = theta1.shape[0]
+    devices = _ray_devices(m)
     if m <= CHUNK:
         parts = rays(theta1)
     else:
-        padded = jnp.concatenate([theta1, jnp.full((-m) % CHUNK, theta1[-1])])
-        chunks = jax.lax.map(rays, padded.reshape(-1, CHUNK))
+        per = CHUNK * len(devices)
+        padded = jnp.concatenate([theta1, jnp.full((-m) % per, theta1[-1])])
+        chunks = _map_chunks(rays, padded.reshape(-1, CHUNK), devices)
         # (chunks, N, CHUNK, ...) -> (N, M, ...); lit has no bounce axis.
         parts = [
             jnp.moveaxis(a, 0, 1).reshape(a.shape[1], -1, *a.shape[3:])[:, :m] for a in chunks[:-1]
@@ -177,6 +179,28 @@ def caustics(wall, source, theta1, bounces, reflectivity=1.0, method="autodiff")
     points, lam, x, r, chord, drawn, lit = parts
     intensity = jnp.asarray(reflectivity, dtype=float) ** jnp.arange(1, bounces + 1)
     return Caustic(theta1, points, lam, x, r, chord, drawn, lit, intensity)
+
+
+def _ray_devices(m):
+    """The CPU devices to share ``m`` rays over: all of them for a large batch, else one.
+
+    caustic_fit asks JAX for one CPU device per core at import; a batch is split only if
+    each device gets at least four chunks. Accelerators run the batch on one device.
+    """
+    devices = jax.devices()
+    if devices[0].platform != "cpu" or m < 4 * CHUNK * len(devices):
+        return devices[:1]
+    return devices
+
+
+def _map_chunks(fn, chunks, devices):
+    """``lax.map(fn, chunks)``, with the chunks shared out over ``devices``."""
+    if len(devices) == 1:
+        return jax.lax.map(fn, chunks)
+    mesh = jax.sharding.Mesh(np.array(devices), ("rays",))
+    spec = jax.sharding.PartitionSpec("rays")
+    return jax.shard_map(lambda c: jax.lax.map(fn, c), mesh=mesh, in_specs=spec,
+                         out_specs=spec)(chunks)
 
 
 def _rays(wall, source, theta1, bounces, method):

@@ -66,12 +66,7 @@ class AbstractWall(eqx.Module):
 
     def support(self, theta):
         """Support function h(theta) in the cavity frame, length units."""
-        c = self.pose.center
-        return (
-            self.local_support(theta - self.pose.rotation)
-            + c[0] * jnp.cos(theta)
-            + c[1] * jnp.sin(theta)
-        )
+        return self.local_support(theta - self.pose.rotation) + dot(unit(theta), self.pose.center)
 
     def _support_and_slope(self, theta):
         return jax.jvp(self.support, (theta,), (jnp.ones_like(theta),))
@@ -86,7 +81,8 @@ class AbstractWall(eqx.Module):
     def point(self, theta):
         """Boundary point x(theta) = h n + h' t; shape ``theta.shape + (2,)``."""
         h, h1 = self._support_and_slope(theta)
-        c, s = jnp.cos(theta), jnp.sin(theta)
+        n = unit(theta)
+        c, s = n[..., 0], n[..., 1]
         return jnp.stack([h * c - h1 * s, h * s + h1 * c], axis=-1)
 
     def normal(self, theta):
@@ -170,7 +166,8 @@ class AbstractWall(eqx.Module):
             lo = jnp.where(f > 0, theta, lo)
             hi = jnp.where(f > 0, hi, theta)
             step = theta - safe_div(f, f1)
-            inside = (step > lo) & (step < hi)
+            # Inclusive: a converged step lands on the bracket end it just set.
+            inside = (step >= lo) & (step <= hi)
             new = jnp.where(inside, step, 0.5 * (lo + hi))
             return i + 1, new, lo, hi, jnp.max(jnp.abs(new - theta))
 
@@ -182,7 +179,10 @@ class AbstractWall(eqx.Module):
         half = jnp.pi / 2
         start = jnp.clip(wall0._exit_guess(p0, u0, phi), phi - half + 1e-12, phi + half - 1e-12)
         _, theta, *_ = jax.lax.while_loop(
-            not_done, newton_or_bisect, (0, start, phi - half, phi + half, jnp.inf)
+            # The infinite start change is built from start so that it varies like it
+            # (a shard_map over devices needs the carry types to match).
+            not_done, newton_or_bisect,
+            (0, start, phi - half, phi + half, jnp.max(jnp.full_like(start, jnp.inf))),
         )
         theta = jax.lax.stop_gradient(theta)
         for _ in range(_DIFFERENTIABLE_STEPS):

@@ -6,12 +6,17 @@ the branch that is thrown away can be NaN or infinite (a plain ``where`` still
 back-propagates ``0 * inf = nan`` from the discarded branch).
 """
 
+import jax
 import jax.numpy as jnp
 
 
 def unit(angle):
-    """Unit vector (cos, sin) of ``angle`` (radians); shape ``angle.shape + (2,)``."""
-    return jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1)
+    """Unit vector (cos, sin) of ``angle`` (radians); shape ``angle.shape + (2,)``.
+
+    The barrier makes XLA compute the cos and sin once and keep them: left to itself,
+    XLA's CPU backend recomputes them inside every fused loop that reads them.
+    """
+    return jax.lax.optimization_barrier(jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1))
 
 
 def perp(v):

@@ -250,3 +250,18 @@ def test_vmap_over_sources_matches_one_at_a_time():
         one = caustics(wall, s, theta1, 2)
         np.testing.assert_array_equal(np.asarray(many.drawn[i]), np.asarray(one.drawn))
         np.testing.assert_allclose(np.asarray(many.points[i]), np.asarray(one.points), atol=1e-12)
+
+
+def test_large_batches_shared_over_devices_match_small_ones():
+    """A batch big enough to be chunked (and split over CPU devices) equals its pieces."""
+    wall = Fourier(**FOURIER_COEFFS, pose=Pose((0.2, 0.1), 0.4))
+    source = Source.point(-2.0, 3.0)
+    theta1 = jnp.asarray(theta_grid(9001))  # not a multiple of the chunk: padding is cut
+    whole = caustics(wall, source, theta1, 2)
+    pieces = [caustics(wall, source, theta1[i:i + 500], 2) for i in range(0, 9001, 500)]
+    for name in ("points", "lam", "chord", "drawn"):
+        got = np.asarray(getattr(whole, name))
+        want = np.concatenate([np.asarray(getattr(p, name)) for p in pieces], axis=1)
+        np.testing.assert_allclose(got, want, atol=1e-12, err_msg=name)
+    np.testing.assert_array_equal(np.asarray(whole.lit),
+                                  np.concatenate([np.asarray(p.lit) for p in pieces]))
