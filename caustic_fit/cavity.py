@@ -26,12 +26,11 @@ from caustic_fit.numerics import cross, dot, safe_arctan2, safe_div, safe_sqrt, 
 
 # The bracketed Newton iteration stops once no angle moves by more than the tolerance
 # (or after the step limit, which bisection alone would meet to 1e-12 rad); the two
-# differentiable steps below then square the error twice, to machine precision.
+# differentiable steps below then take the error to machine precision.
 _NEWTON_STEPS = 60
 _NEWTON_TOLERANCE = 1e-9
-# Two last Newton steps are taken with gradients on: each step squares the error, so the
-# result is exact to third order in a parameter change, which makes first and second
-# derivatives (a gradient of the forward-mode envelope) those of the exact solution.
+# Two last steps are taken with gradients on, so that first and second derivatives (a
+# gradient of the forward-mode envelope) are those of the exact solution (see ``exit``).
 _DIFFERENTIABLE_STEPS = 2
 
 
@@ -186,8 +185,12 @@ class AbstractWall(eqx.Module):
         )
         theta = jax.lax.stop_gradient(theta)
         for _ in range(_DIFFERENTIABLE_STEPS):
-            f, f1 = f_and_slope(self, theta, p, u)
-            theta = theta - safe_div(f, f1)
+            # Only f carries gradients; the slope is held at its value. At the root these
+            # steps are then exact to second order in any parameter (each step adds one
+            # order), which is what the envelope's forward derivative and a gradient of it
+            # need, at about half the cost of differentiating the slope too.
+            _, f1 = f_and_slope(wall0, jax.lax.stop_gradient(theta), p0, u0)
+            theta = theta - safe_div(cross(self.point(theta) - p, u), f1)
         return theta, dot(self.point(theta) - p, u)
 
     def exit_hit(self, p, u):

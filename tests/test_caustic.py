@@ -230,13 +230,15 @@ def test_gradients_are_finite_at_singular_points(wall, source):
     theta1 = jnp.asarray(theta_grid(64))  # contains 0, +-pi/2 and -pi exactly
 
     def total(wall, source):
-        result = caustics(wall, source, theta1, 3)
+        # Two bounces: the second starts from every kind of first hit; a third would only
+        # add compile time (the finite-difference test goes to three).
+        result = caustics(wall, source, theta1, 2)
         return jnp.sum(result.points) + jnp.sum(result.lam) + jnp.sum(result.chord)
 
     grads = eqx.filter_grad(total)(wall, source)
     leaves = jax.tree_util.tree_leaves(grads)
     assert leaves and all(np.all(np.isfinite(np.asarray(v))) for v in leaves)
-    values = caustics(wall, source, theta1, 3)
+    values = caustics(wall, source, theta1, 2)
     assert all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree_util.tree_leaves(values))
 
 
