@@ -1290,13 +1290,9 @@ def _count(text):
 
 
 def _seed(text):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
+    from caustic_fit.cli import int_at_least
+
+    return int_at_least(0)(text)
 
 
 def scene_path(text):
