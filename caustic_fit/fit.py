@@ -1,32 +1,16 @@
 """Fitting the caustic model to ridge points: residuals, solver, multi-start, uncertainty.
 
-Status: a prototype for issue 5, not used by the command and not yet tested. Known
-problems, measured on ridge points sampled from a circle's caustic (R = 300, noise
-0.3): the frame rotation and the source azimuth are one degree of freedom for a circle
-(the fit traded 0.013 rad between them, and the reported sigma, 0.0002, ignores it);
-12 starts take 50 s on 2 cores, and LM stopped at its 100-step limit.
-
-The data are ridge points in the cavity frame (from the ridge extractor, bias already
-corrected). The parameters of a source fit are the source as (from_angle,
-inverse_distance), which covers lamps inside and outside the wall and parallel light
-continuously, and a small similarity correction of the frame the points were mapped
-with (shift, rotation, log of the scale), because the outline that defined that frame is
-itself a measurement.
-
-Residuals, for each ridge point p: its signed distance to the nearest drawn model
-caustic of any bounce, measured along the model curve's normal at the foot point. The
-foot is the nearest model sample refined by one Gauss-Newton step along the curve and
-re-evaluated exactly (not snapped to a sample). The foot's position and the normal are
-held fixed under differentiation (the envelope theorem makes that the exact gradient of
-the distance). Then, so that a model caustic lying where the photo shows nothing costs
-something, for each drawn model sample its distance to the nearest ridge point. Both go
-through a Cauchy loss, by transforming the residuals (optimistix has no robust loss):
-r -> sign(r) c sqrt(log(1 + (r / c)^2)), whose square is the Cauchy cost.
-
-The solver is optimistix's Levenberg-Marquardt with throw=False and the result checked;
-a grid of starts over (from_angle, inverse_distance) is solved in one vmapped call and
-the best robust cost wins. The covariance is (J^T J)^-1 scaled by the robust residual
-variance at the optimum.
+Status: a prototype for issue 5, not used by the command and not yet tested. Measured
+on 600 ridge points sampled from a circle's first-bounce caustic (R = 300, Gaussian
+noise 0.3), 12 x 4 starts of which the best 3 are solved, then a second LM stage with the
+priors weighted by the measured residual scale (0.29 to 0.30, as it should be):
+- (from, q) = (0.8, 1.6): 0.79995 +- 0.00013, 1.59987 +- 0.00030 (within 1 sigma);
+- parallel light from 2.5: 2.50000 +- 0.00011, q = -0.0067 +- 0.0006 (11 sigma off:
+  q should be held >= 0, and the frame shift, 0.4, trades off against q);
+- (-1.0, 0.5): -0.99993 +- 0.00013, 0.49604 +- 0.00058 (7 sigma off in q).
+So the sigma of q is too small where the shift is free; the cold compile takes about
+60 s and a warm fit 3 s on 2 cores. The frame rotation is held at 0 for circles (there
+it is the source azimuth again).
 """
 
 import equinox as eqx
@@ -58,13 +42,15 @@ class SourceParams(eqx.Module):
     def source(self, wall):
         return Source.polar(self.from_angle, self.inverse_distance, wall)
 
-    def to_data_frame(self, points):
+    def to_data_frame(self, points, rotation_free=1.0):
         """Model points (..., 2) where the corrected frame puts them among the data.
 
         Distances are measured there, in the data's frame: measured in the model's frame
         a larger scale would shrink every residual and the fit would run away with it.
+        ``rotation_free`` = 0 holds the rotation at 0 (a circle: it is the azimuth again).
         """
-        c, s = jnp.cos(self.rotation), jnp.sin(self.rotation)
+        angle = self.rotation * rotation_free
+        c, s = jnp.cos(angle), jnp.sin(angle)
         q = points * jnp.exp(self.log_scale)
         return jnp.stack([c * q[..., 0] - s * q[..., 1], s * q[..., 0] + c * q[..., 1]], -1) + self.shift
 
@@ -80,6 +66,9 @@ class FitProblem(eqx.Module):
         coverage_weight: weight of the coverage residuals.
         frame_sigma: (3,) prior sigma of the frame correction: shift (length), rotation
             (rad), log scale; it keeps the correction small, as the outline is measured.
+        noise: the data's residual scale (length), by which the prior rows are weighted
+            so that s^2 (J^T J)^-1 gives them their own variance.
+        rotation_free: 1.0, or 0.0 to hold the frame rotation (a circular wall).
         bounces: number of bounces in the model (static).
     """
 
@@ -89,6 +78,8 @@ class FitProblem(eqx.Module):
     robust_scale: jax.Array
     coverage_weight: jax.Array
     frame_sigma: jax.Array
+    noise: jax.Array
+    rotation_free: jax.Array
     bounces: int = eqx.field(static=True)
 
 
@@ -100,8 +91,8 @@ def cauchy(r, c):
 def _curve(params, problem, theta1):
     """The model caustics on ``theta1``, their points moved into the data's frame."""
     model = caustics(problem.wall, params.source(problem.wall), theta1, problem.bounces)
-    return eqx.tree_at(
-        lambda c: c.points, model, params.to_data_frame(model.points))
+    return eqx.tree_at(lambda c: c.points, model,
+                       params.to_data_frame(model.points, problem.rotation_free))
 
 
 def residuals(params, problem):
@@ -143,8 +134,9 @@ def residuals(params, problem):
     coverage = jnp.where(drawn, safe_sqrt(jnp.sum((model.points.reshape(-1, 2)
                                                    - points[closest]) ** 2, axis=-1)), 0.0)
     c = problem.robust_scale
-    frame = jnp.concatenate([params.shift, params.rotation[None], params.log_scale[None]])
-    prior = frame / problem.frame_sigma[jnp.array([0, 0, 1, 2])]
+    frame = jnp.concatenate([params.shift, (params.rotation * problem.rotation_free)[None],
+                             params.log_scale[None]])
+    prior = problem.noise * frame / problem.frame_sigma[jnp.array([0, 0, 1, 2])]
     return jnp.concatenate([cauchy(distance, c),
                             jnp.sqrt(problem.coverage_weight) * cauchy(coverage, c), prior])
 
@@ -192,7 +184,7 @@ def covariance(params, problem):
 
 
 def fit_source(points, wall, bounces=1, samples=720, robust_scale=None, coverage_weight=0.05,
-               frame_sigma=(0.005, 0.005, 0.005), starts=None, rtol=1e-8, atol=1e-10,
+               frame_sigma=(0.005, 0.005, 0.005), starts=None, keep=3, rtol=1e-8, atol=1e-10,
                max_steps=100):
     """Estimate the source (and a frame correction) from ridge points.
 
@@ -204,39 +196,61 @@ def fit_source(points, wall, bounces=1, samples=720, robust_scale=None, coverage
         robust_scale: Cauchy scale, length units (default 1% of the mean radius).
         coverage_weight: weight of the coverage residuals against the point residuals.
         frame_sigma: prior sigma of the frame correction, as fractions: shift / mean
-            radius, rotation (rad), log scale.
-        starts: a batched SourceParams (default ``start_grid()``).
+            radius, rotation (rad), log scale. A circle's rotation is held at 0.
+        starts: a batched SourceParams (default ``start_grid()``); the ``keep`` with the
+            lowest starting cost are solved.
 
     Returns:
         dict with "params" (best SourceParams), "sigma" (SourceParams of standard
-        deviations), "converged", "cost", "start_cost", "alternatives" (other starts
-        within 1% of the best cost whose source differs), "steps".
-        A fit that did not converge is reported with converged False, never raised.
+        deviations; 0 for a parameter held fixed), "converged", "cost", "start_cost",
+        "alternatives" (other solved starts within 1% of the best cost whose source
+        differs), "steps". A fit that did not converge is reported with converged False,
+        never raised.
     """
+    from caustic_fit.cavity import Circle
+
     points = jnp.asarray(points, float)
     radius = float(wall.mean_radius())
     scale = 0.01 * radius if robust_scale is None else float(robust_scale)
     sigma = np.asarray(frame_sigma, float) * np.array([radius, 1.0, 1.0])
     problem = FitProblem(wall, points, jnp.asarray(theta_grid(samples)), jnp.asarray(scale),
-                         jnp.asarray(float(coverage_weight)), jnp.asarray(sigma), int(bounces))
+                         jnp.asarray(float(coverage_weight)), jnp.asarray(sigma),
+                         jnp.asarray(scale), jnp.asarray(0.0 if isinstance(wall, Circle) else 1.0),
+                         int(bounces))
     starts = start_grid() if starts is None else starts
-    start_cost = jax.vmap(lambda y: jnp.sum(residuals(y, problem) ** 2))(starts)
+    start_cost = np.asarray(_start_costs(starts, problem))
+    chosen = np.argsort(np.where(np.isfinite(start_cost), start_cost, np.inf))[:keep]
+    starts = jax.tree_util.tree_map(lambda a: a[chosen], starts)
     values, ok, cost, steps = solve_starts(starts, problem, rtol, atol, max_steps)
     cost = np.where(np.isfinite(np.asarray(cost)), np.asarray(cost), np.inf)
     best = int(np.argmin(cost))
     params = jax.tree_util.tree_map(lambda a: a[best], values)
+    # Second stage: weight the priors by the residual scale the data show, and polish.
+    r = np.asarray(residuals(params, problem))[: points.shape[0]]
+    noise = max(float(np.sqrt(np.mean(r**2))), 1e-12 * radius)
+    problem = eqx.tree_at(lambda p: p.noise, problem, jnp.asarray(noise))
+    values2, ok2, cost2, steps2 = solve_starts(
+        jax.tree_util.tree_map(lambda a: a[None], params), problem, rtol, atol, max_steps)
+    params = jax.tree_util.tree_map(lambda a: a[0], values2)
     cov = covariance(params, problem)
     sigma_flat = jnp.sqrt(jnp.clip(jnp.diag(cov), 0.0))
     _, unravel = jax.flatten_util.ravel_pytree(params)
     close = [i for i in range(cost.size) if i != best and cost[i] <= 1.01 * cost[best]
              and abs(float(values.inverse_distance[i] - params.inverse_distance)) > 0.02]
+    final = float(cost2[0])
+    first = float(start_cost[chosen[best]])
     return {
         "params": params,
         "sigma": unravel(sigma_flat),
-        "converged": bool(ok[best]) and np.isfinite(cost[best])
-        and cost[best] <= float(start_cost[best]) + 1e-12,
-        "cost": float(cost[best]),
-        "start_cost": float(start_cost[best]),
+        "converged": bool(ok[best]) and bool(ok2[0]) and np.isfinite(final),
+        "cost": final,
+        "start_cost": first,
         "alternatives": [jax.tree_util.tree_map(lambda a: a[i], values) for i in close],
-        "steps": int(steps[best]),
+        "steps": int(steps[best]) + int(steps2[0]),
+        "noise": noise,
     }
+
+
+@eqx.filter_jit
+def _start_costs(starts, problem):
+    return jax.vmap(lambda y: jnp.sum(residuals(y, problem) ** 2))(starts)
