@@ -16,7 +16,12 @@ Pipeline (``extract_ridges``), on a linear-luminance float32 image:
    lambda_max / lambda_min > ``blob_ratio``.
 3. Hysteresis (ridge pixels above the low SNR, in components that reach the high SNR) and
    linking into polylines (an 8-connected walk along each component's contour); short
-   polylines (glints, noise) are dropped.
+   polylines (glints, noise) are dropped. On real photos the second-difference noise
+   estimate is far too low (JPEG/WebP flattens it, texture is not white), so (a) the noise
+   level is raised until the median SNR over the mask is that of white noise (about 1),
+   (b) the thresholds have relative floors, fractions of the 99th percentile SNR of the
+   ridge pixels, and (c) polylines shorter than ``min_length`` px are dropped. On clean
+   renders (a) does nothing and (b), (c) remove short streaks only.
 4. Bias correction. A fold caustic's profile is one-sided: I ~ 1/sqrt(d) on its lit side,
    dark on the other; blurred by a PSF of width sigma it peaks 0.765 sigma on the lit side
    of the true caustic. For every point the profile along the normal is sampled from the
@@ -45,6 +50,9 @@ from caustic_fit.io import InputError, RunError
 PEAK_OFFSET = 0.765  # argmax of g, in units of sigma: the bias of an uncorrected ridge point
 SCALES = (1.0, 1.6, 2.5)  # px; Hessian scales (PSF widths ~0.8-2 px and somewhat beyond)
 _CHUNK = 128  # points per block of the profile fits
+REL_LOW, REL_HIGH, REL_PERCENTILE = 0.02, 0.1, 99.0  # relative threshold floors (extract_ridges)
+_WHITE_MEDIAN = 1.0  # median Hessian SNR (best scale) of pure white noise
+MIN_LENGTH = 15.0  # px: shortest polyline kept
 _NOISE_GAIN = 0.244  # std of s^1.5 * d2/dx2 (Gaussian s) of unit white noise, times s^1.5
 
 
@@ -160,6 +168,11 @@ def _link(mask):
         for part in np.split(first, breaks):
             lines.append(ids[part])
     return lines
+
+
+def _arc_length(pts):
+    """Length of a polyline (M, 2), px."""
+    return float(np.hypot(*np.diff(pts, axis=0).T).sum()) if len(pts) > 1 else 0.0
 
 
 def _sample_profiles(image, p, n, tau):
@@ -281,7 +294,9 @@ def _fit_basis(prof, tau, h):
 
 
 def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_ratio=0.5,
-                   min_points=6, correct_bias=True, noise=None, symmetric_ratio=1.2):
+                   min_points=6, correct_bias=True, noise=None, symmetric_ratio=1.2,
+                   rel_low=REL_LOW, rel_high=REL_HIGH, rel_percentile=REL_PERCENTILE,
+                   min_length=MIN_LENGTH, adapt_noise=True):
     """Find the caustic ridges of a linear-luminance image (see the module docstring).
 
     Arguments:
@@ -290,8 +305,21 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
             None for the whole image.
         scales: Hessian scales, px, increasing.
         low, high: hysteresis thresholds on the Hessian signal-to-noise ratio.
+        rel_low, rel_high: relative floors on those thresholds, as fractions of the
+            ``rel_percentile`` percentile of the signal-to-noise ratio over the ridge pixels
+            (after the Steger test): the thresholds used are max(low, rel_low * P) and
+            max(high, rel_high * P). The noise estimate comes from a second difference,
+            which JPEG/WebP compression flattens, so on real photos the absolute thresholds
+            alone come out far too low; the floors scale with the brightest ridges. 0
+            disables them.
+        rel_percentile: the percentile P is taken at (0-100).
+        adapt_noise: raise the noise level (never lower it) by the median SNR over the mask
+            divided by that of white noise (about 1): JPEG texture and compression leave a
+            second difference that underestimates the noise of the Hessian response.
         blob_ratio: reject points where lambda_max / lambda_min exceeds it (glints).
         min_points: shortest polyline kept, in points (about px).
+        min_length: shortest polyline kept, in px of arc length along its points (texture
+            and compression noise leave many short ridges; caustics are long curves).
         correct_bias: move each point from the profile's maximum to the fitted caustic.
         noise: the image's noise std; measured from the image when None.
         symmetric_ratio: reject a point whose one-sided fold fit leaves more than this
@@ -347,6 +375,17 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
             best = np.where(up, strength, best)
             best_snr = np.where(up, snr, best_snr)
             which[up] = i
+    if adapt_noise:
+        # the median SNR over the mask is about 1 for white noise (measured on renders:
+        # 0.9-1.0); compression and texture make it several times larger: raise the noise
+        # level by that factor (never lower it)
+        sel = best_snr[roi_mask]
+        if sel.size > 400_000:
+            sel = sel[:: sel.size // 400_000]
+        factor = max(1.0, float(np.median(sel)) / _WHITE_MEDIAN) if sel.size else 1.0
+        if factor > 1.0:
+            best_snr /= np.float32(factor)
+            noise *= factor
     border = 2
     cand = best_snr > low
     cand &= roi_mask
@@ -380,12 +419,20 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
         return empty
     r, c, v, t, sc = r[keep], c[keep], v[keep], t[keep], sc[keep]
     snr = best_snr[r, c].astype(np.float64)
+    # relative floors on the thresholds (compression flattens the noise estimate)
+    if rel_low > 0 or rel_high > 0:
+        top = float(np.percentile(snr, rel_percentile))
+        low_eff, high_eff = max(low, rel_low * top), max(high, rel_high * top)
+        keep = snr > low_eff
+        r, c, v, t, sc, snr = r[keep], c[keep], v[keep], t[keep], sc[keep], snr[keep]
+    else:
+        high_eff = high
     # hysteresis on the ridge pixels
     ridge = np.zeros(roi.shape, np.uint8)
     ridge[r, c] = 1
     n_lab, labels = cv2.connectedComponents(ridge, connectivity=8)
     strong = np.zeros(n_lab, bool)
-    strong[labels[r, c][snr > high]] = True
+    strong[labels[r, c][snr > high_eff]] = True
     strong[0] = False
     keep = strong[labels[r, c]]
     r, c, v, t, sc, snr = r[keep], c[keep], v[keep], t[keep], sc[keep], snr[keep]
@@ -416,9 +463,10 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
     new = np.full(len(pos), -1, np.int64)
     new[ok] = np.arange(ok.sum())
     out_lines = []
+    pos_ok = pos[ok]
     for ln in polylines:
         ln = new[ln[ok[ln]]]
-        if len(ln) >= min_points:
+        if len(ln) >= min_points and _arc_length(pos_ok[ln]) >= min_length:
             out_lines.append(ln)
     if not out_lines:
         return empty
@@ -442,13 +490,14 @@ def wall_band_px(ellipse):
     return max(5.0, 0.03 * ellipse.axes[1])
 
 
-def photo_ridges(lum, wall, outline=None, correct_bias=True):
+def photo_ridges(lum, wall, outline=None, correct_bias=True, **options):
     """Outline, plane map and ridges of one luminance image.
 
     Arguments:
         lum: (H, W) float32 linear luminance (undistorted if a camera is known).
         wall: the cavity (``caustic_fit.io.wall_from_spec``).
         outline: an ``outline.ImageEllipse`` given by hand, or None to find it.
+        options: keyword options of ``extract_ridges`` (min_length, rel_low, ...).
 
     Returns:
         (ellipse, plane_map, Ridges).
@@ -465,7 +514,7 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True):
     mask = outline.mask(lum.shape, wall_band_px(outline))
     if not mask.any():
         raise RunError("the outline leaves no floor inside its wall band")
-    return outline, pmap, extract_ridges(lum, mask, correct_bias=correct_bias)
+    return outline, pmap, extract_ridges(lum, mask, correct_bias=correct_bias, **options)
 
 
 def ridges_json(ellipse, pmap, r):
@@ -522,6 +571,11 @@ def add_command(sub):
                    help="transfer curve of the file: srgb (default), linear, or an exponent")
     p.add_argument("--no-bias-correction", action="store_true",
                    help="report the profile maxima instead of the fitted caustic positions")
+    p.add_argument("--min-length", type=float, default=MIN_LENGTH, metavar="PX",
+                   help=f"shortest ridge polyline kept, px (default {MIN_LENGTH:g})")
+    p.add_argument("--no-relative-floor", action="store_true",
+                   help="thresholds from the measured noise alone: no relative floors and no "
+                   "noise adaptation (for clean, uncompressed images)")
     p.add_argument("--json", metavar="PATH", help="write the result as JSON ('-': stdout)")
     p.add_argument("--overlay", metavar="PNG", help="draw the outline and the ridges")
     p.set_defaults(func=run_ridges)
@@ -543,7 +597,12 @@ def run_ridges(args):
             raise io.InputError(f"--outline: the centre lies outside the {W} x {H} px photo")
     if float(lum.max()) - float(lum.min()) <= 0:
         raise io.RunError(f"{args.photo}: the photo is uniform: no cup, no caustic")
-    ellipse, pmap, r = photo_ridges(lum, wall, ellipse, not args.no_bias_correction)
+    if args.min_length < 0:
+        raise io.InputError(f"--min-length: must be >= 0, got {args.min_length:g}")
+    options = {"min_length": args.min_length}
+    if args.no_relative_floor:
+        options.update(rel_low=0.0, rel_high=0.0, adapt_noise=False)
+    ellipse, pmap, r = photo_ridges(lum, wall, ellipse, not args.no_bias_correction, **options)
     if args.overlay:
         draw_overlay(args.overlay, lum, ellipse, r)
     if len(r) == 0:

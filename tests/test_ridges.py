@@ -80,3 +80,57 @@ def test_bad_cavity_is_exit_2(tmp_path, capsys):
     path = tmp_path / "p.png"
     cv2.imwrite(str(path), np.zeros((50, 50), np.uint8))
     assert cli.main(["ridges", str(path), "--cavity", "circle:radius=-4"]) == 2
+
+
+@pytest.fixture(scope="module")
+def render12():
+    lum, doc = scene_render(1.2)
+    t = doc["outline"]["plane"]["ellipse"]
+    e = ImageEllipse.make(t["center_px"], t["semi_axes_px"], t["angle_deg"])
+    band = wall_band_px(e)
+    return lum, doc, band, e.mask(lum.shape, band)
+
+
+OFF = {"rel_low": 0.0, "rel_high": 0.0, "min_length": 0.0, "adapt_noise": False}
+
+
+def test_floors_keep_the_render_caustic(render12):
+    """The relative floors, noise adaptation and minimum length lose none of the caustic
+    on a clean render (coverage and share within 3 px as with them off)."""
+    lum, doc, band, mask = render12
+    on = summary(evaluate(extract_ridges(lum, mask).points, doc, band))
+    off = summary(evaluate(extract_ridges(lum, mask, **OFF).points, doc, band))
+    assert on["coverage"] >= off["coverage"] - 0.02
+    assert on["within3"] >= off["within3"] - 0.02
+
+
+def test_min_length(render12):
+    lum, doc, band, mask = render12
+    for L in (15.0, 40.0):
+        r = extract_ridges(lum, mask, min_length=L)
+        assert r.polylines
+        for ln in r.polylines:
+            assert np.hypot(*np.diff(r.points[ln], axis=0).T).sum() >= L
+
+
+def test_jpeg_texture_is_not_ridges(render12):
+    """A textured render saved as a quality-60 JPEG: without the floors the noise estimate
+    is far too low and texture gives thousands of false points (as on the real photos);
+    with them the caustic remains and most points are on it."""
+    import cv2
+
+    lum, doc, band, mask = render12
+    rng = np.random.default_rng(1)
+    g = np.clip(lum / np.percentile(lum, 99.7), 0, 1) ** (1 / 2.2)
+    tex = cv2.GaussianBlur(rng.normal(0, 1, lum.shape).astype(np.float32), (0, 0), 1.5)
+    im = np.clip((g + 0.03 * tex / tex.std()) * 255, 0, 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, 60])
+    jpg = to_luminance(cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE), gamma=2.2)
+    r_off = extract_ridges(jpg, mask, **OFF)
+    r_on = extract_ridges(jpg, mask)
+    off = summary(evaluate(r_off.points, doc, band))
+    on = summary(evaluate(r_on.points, doc, band))
+    assert off["within3"] < 0.2  # the failure this guards against
+    assert len(r_on) < len(r_off) / 5
+    assert on["within3"] >= 0.5
+    assert on["coverage"] >= 0.7 * off["coverage"]
