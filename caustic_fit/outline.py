@@ -328,12 +328,15 @@ def refine(lum, ell, half_px=None, n=720):
     return cur
 
 
-def find_outline(lum, cavity_aspect=1.0, rng=None):
+def find_outline(lum, cavity_aspect=1.0, rng=None, rounds=8):
     """Find the caustic plane's outline in a luminance image (module docstring).
 
     Arguments:
         lum: (H, W) float32 linear luminance.
         cavity_aspect: minor / major axis of the cavity's footprint (1 for a circle).
+        rounds: RANSAC rounds (candidate ellipses). On a real photo the rim, its outer
+            edge, the table and shadows come first; the plane's outline may be the 6th
+            (the coffee photo's liquid surface), so 5 rounds are too few.
 
     Returns:
         ``ImageEllipse`` in pixels of ``lum``.
@@ -344,7 +347,7 @@ def find_outline(lum, cavity_aspect=1.0, rng=None):
     H, W = lum.shape
     f = min(1.0, WORK_PX / max(H, W))
     small = cv2.resize(lum, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1 else lum
-    cands = ransac_candidates(small, rng=rng)
+    cands = ransac_candidates(small, rng=rng, rounds=rounds)
     pick = choose_plane(cands, cavity_aspect)
     if pick is None:
         raise RunError("no outline of a cup floor or liquid surface found (no ellipse has "
