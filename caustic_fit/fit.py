@@ -1,16 +1,15 @@
 """Fitting the caustic model to ridge points: residuals, solver, multi-start, uncertainty.
 
-Status: a prototype for issue 5, not used by the command and not yet tested. Measured
-on 600 ridge points sampled from a circle's first-bounce caustic (R = 300, Gaussian
-noise 0.3), 12 x 4 starts of which the best 3 are solved, then a second LM stage with the
-priors weighted by the measured residual scale (0.29 to 0.30, as it should be):
-- (from, q) = (0.8, 1.6): 0.79995 +- 0.00013, 1.59987 +- 0.00030 (within 1 sigma);
-- parallel light from 2.5: 2.50000 +- 0.00011, q = -0.0067 +- 0.0006 (11 sigma off:
-  q should be held >= 0, and the frame shift, 0.4, trades off against q);
-- (-1.0, 0.5): -0.99993 +- 0.00013, 0.49604 +- 0.00058 (7 sigma off in q).
-So the sigma of q is too small where the shift is free; the cold compile takes about
-60 s and a warm fit 3 s on 2 cores. The frame rotation is held at 0 for circles (there
-it is the source azimuth again).
+Status: a prototype for issue 5, not used by the command; no test yet. Checked at the
+model level only (ridge points sampled from a circle's own first-bounce caustic, R = 300,
+Gaussian noise 0.3, 600 points): ``benchmarks/bench_fit_uncertainty.py`` prints, over 30
+noise realisations at (from, q) = (-1, 0.5), a spread of 1.5e-4 rad and 2.1e-3 against
+mean reported sigmas of 1.4e-4 and 2.4e-3 (ratios 1.11 and 0.87), 2.2 s per warm fit and
+about 20 s for the first (compilation). What it took: the frame rotation is held at 0
+for circles (there it is the source azimuth again); the frame priors are weighted by the
+measured residual scale; the coverage term has a dead zone of 3 noise widths and is kept
+out of the covariance (as data it biased q by 10 sigma). Not done: renders and real ridge
+points, q >= 0, bounces > 1, fit-cavity, reflectivity, the commands.
 """
 
 import equinox as eqx
@@ -131,8 +130,11 @@ def residuals(params, problem):
     distance = jnp.where(has_curve, distance, 10 * problem.robust_scale)
     # Coverage: each drawn model sample should have a ridge point near it.
     closest = jnp.argmin(jnp.sum((samples[:, None] - points[None]) ** 2, axis=-1), axis=1)
-    coverage = jnp.where(drawn, safe_sqrt(jnp.sum((model.points.reshape(-1, 2)
-                                                   - points[closest]) ** 2, axis=-1)), 0.0)
+    gap = safe_sqrt(jnp.sum((model.points.reshape(-1, 2) - points[closest]) ** 2, axis=-1))
+    # A dead zone of 3 noise widths: a model curve the data cover costs nothing, so the
+    # term only stops a caustic from running where the photo shows none, without pulling
+    # on (or claiming information about) a good fit.
+    coverage = jnp.where(drawn, jnp.maximum(gap - 3 * problem.noise, 0.0), 0.0)
     c = problem.robust_scale
     frame = jnp.concatenate([params.shift, (params.rotation * problem.rotation_free)[None],
                              params.log_scale[None]])
@@ -174,13 +176,14 @@ def covariance(params, problem):
     Returns (cov (p, p), names): the parameters in the order of ``names``.
     """
     flat, unravel = jax.flatten_util.ravel_pytree(params)
-    jac = jax.jacfwd(lambda v: residuals(unravel(v), problem))(flat)
-    r = residuals(params, problem)
-    used = jnp.sum(jnp.any(jac != 0, axis=1))
-    dof = jnp.maximum(used - flat.size, 1)
+    p = problem.points.shape[0]
+    # The point rows and the prior rows: the coverage rows are a penalty, not data.
+    rows = lambda v: (lambda r: jnp.concatenate([r[:p], r[-4:]]))(residuals(unravel(v), problem))
+    jac = jax.jacfwd(rows)(flat)
+    r = residuals(params, problem)[:p]
+    dof = jnp.maximum(p - flat.size, 1)
     s2 = jnp.sum(r**2) / dof
-    cov = s2 * jnp.linalg.pinv(jac.T @ jac)
-    return cov
+    return s2 * jnp.linalg.pinv(jac.T @ jac)
 
 
 def fit_source(points, wall, bounces=1, samples=720, robust_scale=None, coverage_weight=0.05,
