@@ -10,6 +10,8 @@ import math
 import os
 import sys
 
+from caustic_fit.io import int_at_least
+
 _PROG = "caustic-fit"
 
 
@@ -18,21 +20,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
-def int_at_least(minimum):
-    """An argparse type: an integer >= ``minimum``, with a one-line message otherwise."""
-
-    def parse(text):
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
-        return value
-
-    return parse
 
 
 _positive_int = int_at_least(1)

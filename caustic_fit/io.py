@@ -68,6 +68,22 @@ _REQUIRED = {
 }
 
 
+def int_at_least(minimum):
+    """An argparse type: an integer >= ``minimum``, with a one-line message otherwise."""
+    import argparse
+
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
 def parse_spec(text):
     """``"kind:key=value,key=value"`` -> ``{"kind": kind, key: float, ...}``."""
     kind, sep, rest = text.partition(":")

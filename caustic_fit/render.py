@@ -1289,10 +1289,7 @@ def _count(text):
     return value
 
 
-def _seed(text):
-    from caustic_fit.cli import int_at_least
-
-    return int_at_least(0)(text)
+_seed = io.int_at_least(0)
 
 
 def scene_path(text):
