@@ -1,7 +1,7 @@
 """Fitting the caustic model to ridge points: residuals, solver, multi-start, uncertainty.
 
-Status: a prototype for issue 5, not used by the command; no test yet. Checked at the
-model level only (ridge points sampled from a circle's own first-bounce caustic, R = 300,
+Status: a prototype for issue 5, not used by the command; tests/test_fit.py recovers two
+known sources within 4 reported sigmas. Checked at the model level only (ridge points sampled from a circle's own first-bounce caustic, R = 300,
 Gaussian noise 0.3, 600 points): ``benchmarks/bench_fit_uncertainty.py`` prints, over 30
 noise realisations at (from, q) = (-1, 0.5), a spread of 1.5e-4 rad and 2.1e-3 against
 mean reported sigmas of 1.4e-4 and 2.4e-3 (ratios 1.11 and 0.87), 2.2 s per warm fit and
@@ -188,7 +188,7 @@ def covariance(params, problem):
 
 def fit_source(points, wall, bounces=1, samples=720, robust_scale=None, coverage_weight=0.05,
                frame_sigma=(0.005, 0.005, 0.005), starts=None, keep=3, rtol=1e-8, atol=1e-10,
-               max_steps=100):
+               max_steps=300):
     """Estimate the source (and a frame correction) from ridge points.
 
     Arguments:
@@ -202,6 +202,8 @@ def fit_source(points, wall, bounces=1, samples=720, robust_scale=None, coverage
             radius, rotation (rad), log scale. A circle's rotation is held at 0.
         starts: a batched SourceParams (default ``start_grid()``); the ``keep`` with the
             lowest starting cost are solved.
+        max_steps: LM step limit per stage (the nearest-point assignment changes in
+            jumps, so the last digits come slowly: 100 steps were seen to be too few).
 
     Returns:
         dict with "params" (best SourceParams), "sigma" (SourceParams of standard
