@@ -1,7 +1,8 @@
 """Fitting the caustic model to ridge points: residuals, solver, multi-start, uncertainty.
 
 Status: a prototype for issue 5, not used by the command; tests/test_fit.py recovers two
-known sources within 4 reported sigmas. Checked at the model level only (ridge points sampled from a circle's own first-bounce caustic, R = 300,
+known sources within 4 reported sigmas. Checked at the model level only
+(ridge points sampled from a circle's own first-bounce caustic, R = 300,
 Gaussian noise 0.3, 600 points): ``benchmarks/bench_fit_uncertainty.py`` prints, over 30
 noise realisations at (from, q) = (-1, 0.5), a spread of 1.5e-4 rad and 2.1e-3 against
 mean reported sigmas of 1.4e-4 and 2.4e-3 (ratios 1.11 and 0.87), 2.2 s per warm fit and
