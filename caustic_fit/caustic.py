@@ -130,9 +130,8 @@ def _lambda_coddington(wall, source, theta1, bounces):
 
 
 # Rays are traced in chunks of this many: every intermediate of a chunk stays in cache.
-# XLA on the CPU writes each of its ~60 fused loops out to memory, so on large arrays
-# the work is memory-bound; 1024 measured about 3x faster than unchunked
-# (benchmarks/bench_caustic.py prints the throughput).
+# XLA on the CPU writes each of its fused loops out to memory, so on large arrays the
+# work is memory-bound (benchmarks/bench_caustic.py prints the throughput).
 CHUNK = 1024
 
 

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from caustic_fit.numerics import cross, dot, safe_arctan2, safe_div, safe_sqrt, unit
+from caustic_fit.numerics import cross, dot, perp, safe_arctan2, safe_div, safe_sqrt, unit
 
 # The bracketed Newton iteration stops once no angle moves by more than the tolerance
 # (or after the step limit, which bisection alone would meet to 1e-12 rad); the two
@@ -117,8 +117,7 @@ class AbstractWall(eqx.Module):
         def slope_and_curvature(theta):
             h, h1, h2 = self.support_derivatives(theta)
             n = unit(theta)
-            t = jnp.stack([-n[..., 1], n[..., 0]], axis=-1)
-            return h1 - dot(t, p), h + h2 - (h - dot(n, p))
+            return h1 - dot(perp(n), p), h + h2 - (h - dot(n, p))
 
         for _ in range(4):
             g, g1 = slope_and_curvature(theta)
@@ -145,6 +144,15 @@ class AbstractWall(eqx.Module):
 
         Returns:
             (theta, s): the normal angle of the exit point and the distance to it.
+        """
+        _, normal, s = self.exit_hit(p, u)
+        return safe_arctan2(normal[..., 1], normal[..., 0]), s
+
+    def exit_hit(self, p, u):
+        """Like ``exit``, but returns (point (..., 2), outward normal (..., 2), distance).
+
+        The bounce tracer uses this form: circles and ellipses give it in closed form
+        without any trigonometry, which is most of the cost of a bounce.
 
         This generic version solves f(theta) = det(x(theta) - p, u) = 0 by Newton's
         method safeguarded by bisection, on the half turn where n . u > 0: there
@@ -156,7 +164,7 @@ class AbstractWall(eqx.Module):
         def f_and_slope(wall, theta, p, u):
             h, h1, h2 = wall.support_derivatives(theta)
             n = unit(theta)
-            x = h[..., None] * n + h1[..., None] * jnp.stack([-n[..., 1], n[..., 0]], -1)
+            x = h[..., None] * n + h1[..., None] * perp(n)
             return cross(x - p, u), -(h + h2) * dot(n, u)
 
         def newton_or_bisect(state):
@@ -191,16 +199,8 @@ class AbstractWall(eqx.Module):
             # need, at about half the cost of differentiating the slope too.
             _, f1 = f_and_slope(wall0, jax.lax.stop_gradient(theta), p0, u0)
             theta = theta - safe_div(cross(self.point(theta) - p, u), f1)
-        return theta, dot(self.point(theta) - p, u)
-
-    def exit_hit(self, p, u):
-        """Like ``exit``, but returns (point (..., 2), outward normal (..., 2), distance).
-
-        The bounce tracer uses this form: circles and ellipses give it without any
-        trigonometry, which is most of the cost of a bounce.
-        """
-        theta, s = self.exit(p, u)
-        return self.point(theta), unit(theta), s
+        x = self.point(theta)
+        return x, unit(theta), dot(x - p, u)
 
     def curvature_radius_at(self, normal):
         """Radius of curvature where the outward normal is the unit vector ``normal``."""
@@ -248,10 +248,6 @@ class Circle(AbstractWall):
         s = _exit_distance_quadratic(dot(u, u), dot(q, u), dot(q, q) - self.radius**2)
         hit = q + s[..., None] * u
         return hit + self.pose.center, hit / self.radius, s
-
-    def exit(self, p, u):
-        _, normal, s = self.exit_hit(p, u)
-        return safe_arctan2(normal[..., 1], normal[..., 0]), s
 
     def curvature_radius_at(self, normal):
         return self.radius + 0.0 * normal[..., 0]
@@ -304,10 +300,6 @@ class Ellipse(AbstractWall):
         grad = hit * inv
         normal = grad / jnp.sqrt(dot(grad, grad))[..., None]
         return self._rotate(hit, 1.0) + self.pose.center, self._rotate(normal, 1.0), s
-
-    def exit(self, p, u):
-        _, normal, s = self.exit_hit(p, u)
-        return safe_arctan2(normal[..., 1], normal[..., 0]), s
 
     def curvature_radius_at(self, normal):
         # rho = a^2 b^2 / h^3, with h the support along the normal (in the local frame).

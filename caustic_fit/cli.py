@@ -141,10 +141,11 @@ def caustic_json(result, wall, source, reflectivity):
     from caustic_fit import io
 
     bounces = []
+    intensity = result.intensity.tolist()
     for k, segments in enumerate(model.drawn_segments(result), start=1):
         bounces.append({
             "n": k,
-            "intensity": float(reflectivity) ** k,
+            "intensity": intensity[k - 1],
             "segments": [
                 {"theta": theta.tolist(), "points": points.tolist()} for theta, points in segments
             ],

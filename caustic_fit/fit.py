@@ -9,7 +9,7 @@ mean reported sigmas of 1.4e-4 and 2.4e-3 (ratios 1.11 and 0.87), 2.2 s per warm
 about 20 s for the first (compilation). What it took: the frame rotation is held at 0
 for circles (there it is the source azimuth again); the frame priors are weighted by the
 measured residual scale; the coverage term has a dead zone of 3 noise widths and is kept
-out of the covariance (as data it biased q by 10 sigma). Not done: renders and real ridge
+out of the covariance (counted as data it biased q and made its sigma too small). Not done: renders and real ridge
 points, q >= 0, bounces > 1, fit-cavity, reflectivity, the commands.
 """
 
@@ -32,12 +32,6 @@ class SourceParams(eqx.Module):
     shift: jax.Array
     rotation: jax.Array
     log_scale: jax.Array
-
-    @classmethod
-    def start(cls, from_angle, inverse_distance):
-        z = jnp.zeros(())
-        return cls(jnp.asarray(from_angle, float), jnp.asarray(inverse_distance, float),
-                   jnp.zeros(2), z, z)
 
     def source(self, wall):
         return Source.polar(self.from_angle, self.inverse_distance, wall)

@@ -15,6 +15,7 @@ Every problem with user input raises ``InputError`` with one line that says what
 wrong; the command turns it into exit code 2.
 """
 
+import argparse
 import json
 import math
 import os
@@ -70,7 +71,6 @@ _REQUIRED = {
 
 def int_at_least(minimum):
     """An argparse type: an integer >= ``minimum``, with a one-line message otherwise."""
-    import argparse
 
     def parse(text):
         try:

@@ -160,4 +160,5 @@ def _describe(panel):
     s = io.source_to_dict(panel["source"], panel["wall"])
     where = f"S = ({s['x']:g}, {s['y']:g})" if s["kind"] == "point" else f"from {s['from_deg']:g} deg"
     shown = panel["show"] or list(range(1, panel["bounces"] + 1))
-    return f"{where}, bounce {'-'.join(map(str, [min(shown), max(shown)])) if len(shown) > 1 else shown[0]}"
+    bounces = f"{min(shown)}-{max(shown)}" if len(shown) > 1 else f"{shown[0]}"
+    return f"{where}, bounce {bounces}"
