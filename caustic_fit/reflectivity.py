@@ -94,6 +94,8 @@ from caustic_fit.numerics import safe_normalize
 from caustic_fit.ridges import caustic_profile
 
 _CHUNK = model.CHUNK  # the model runs a batch of at most this many rays unsharded
+LIT_MARGIN = 1.0  # the lit range's margin, in units of the window's reach mu
+SYSTEMATIC = 0.03  # relative accuracy of the bounce ratio of the amplitude factor (renders)
 PEAK = 1.0211303194942047  # max_t of the integral of x^-1/2 phi(t - x) over x > 0
 _BOUNCE_AXIS = ("points", "dpoints", "directions", "ddirections", "hits", "chord", "lam",
                 "drawn")
@@ -273,7 +275,7 @@ def _runs(mask):
 # ---------------------------------------------------------------------------------------
 
 
-def _fit(B, err, k, f, ell, parallel, start=None):
+def _fit(B, err, k, f, ell, parallel, start=None, height=None):
     """Weighted least squares B = c r^k f w(ell; H); returns (r, H, c, rss)."""
     wgt = 1.0 / np.maximum(err, 1e-30) ** 2
 
@@ -289,6 +291,13 @@ def _fit(B, err, k, f, ell, parallel, start=None):
         return float(np.sum(wgt * (B - c * m) ** 2)), c
 
     scale = float(np.median(ell))
+    if height is not None and not parallel:  # a known lamp height: fit r alone
+        lh = math.log(height)
+        res = minimize(lambda x: cost((x[0], lh))[0], [0.0 if start is None else start[0]],
+                       method="Nelder-Mead", options=dict(xatol=1e-6, fatol=1e-12, maxiter=400))
+        x = (res.x[0], lh)
+        rss, c = cost(x)
+        return math.exp(x[0]), height, c, rss, x
     if start is None:
         lr = np.log(np.linspace(0.05, 1.3, 26))
         lh = [0.0] if parallel else np.log(scale * np.geomspace(0.02, 50, 41))
@@ -321,9 +330,63 @@ def _lit_model(F, lit_param, mu, parallel, inside):
     return ok
 
 
+def _lit_edges(g, F, source, lit_param, parallel, inside):
+    """Points (mm) of the plane where the lit range of some leg ends: steps in the light.
+
+    Leg 0 runs from the lamp (the entry crossing for the sun) to the first hit, leg j from
+    hit j along r_j for the chord L_j; a ray of that leg lands at path length l where the
+    lit range says, so each end of the range draws an edge curve on the floor.
+    """
+    ell1, ell_in, lit = F["ell1"], F["ell_in"], g["lit"]
+    d = g["incident"]
+    if parallel:
+        t = lit_param
+        ends = [np.full_like(ell1, t), t + ell1]
+        start0 = g["x1"] - ell1[:, None] * d
+    else:
+        q = lit_param
+        ends = [] if q <= 0 else [ell1 / q] + ([] if inside else [ell_in / q])
+        xyw = np.asarray(source.xyw)
+        start0 = np.broadcast_to(xyw[:2] / xyw[2], g["x1"].shape)
+    legs = [(start0, d, np.zeros_like(ell1), ell1, ell_in)]
+    before = ell1.copy()
+    for j in range(g["hits"].shape[0]):
+        legs.append((g["hits"][j], g["directions"][j], before.copy(), g["chord"][j], None))
+        before = before + g["chord"][j]
+    curves = []
+    for start, u, l0, length, floor_from in legs:
+        for e in ends:
+            a = e - l0
+            ok = lit & np.isfinite(a) & (a >= 0) & (a <= length)
+            if floor_from is not None:
+                ok &= e >= floor_from
+            curves.append((start + np.where(ok, a, 0.0)[:, None] * u, ok))
+    return curves
+
+
+def _densify(curves, to_image, step=1.0, jump=30.0):
+    """Pixel points along the given (points (M, 2), ok (M,)) curves, at most ``step`` apart
+    (consecutive samples further than ``jump`` px apart are not joined)."""
+    out = []
+    for pts, ok in curves:
+        if not ok.any():
+            continue
+        px = np.asarray(to_image(pts), float)
+        out.append(px[ok])
+        both = ok[1:] & ok[:-1]
+        a, b = px[:-1][both], px[1:][both]
+        dist = np.hypot(*(b - a).T)
+        sel = (dist > step) & (dist < jump) & np.isfinite(dist)
+        for p0, p1, n in zip(a[sel], b[sel], np.ceil(dist[sel] / step).astype(int)):
+            f = np.linspace(0, 1, n + 1)[1:-1, None]
+            out.append(p0 + f * (p1 - p0))
+    return np.concatenate(out) if out else np.zeros((0, 2))
+
+
 def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=None,
-                          wall_band_px=None, samples=2048, min_points=20, block_px=40.0,
-                          details=False):
+                          wall_band_px=None, height=None, wall_height=None, samples=2048,
+                          min_points=20,
+                          block_px=40.0, details=False):
     """Estimate the wall's reflectivity from the brightness of the bounce orders.
 
     Arguments:
@@ -334,6 +397,10 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
         psf_sigma_px: the PSF width in px (None: fitted to the caustic profiles).
         wall_band_px: the band along the wall left out, px (None: 3% of the outline's minor
             semi-axis, at least 5 px, as ``ridges.wall_band_px``).
+        height: the lamp's height above the caustic plane, mm, if known (None: fitted with
+            r; ignored for the sun).
+        wall_height: the rim's height above the caustic plane, mm, if known: where the lit
+            range shows q = 1 - D / H (a lamp above the rim), H = D / (1 - q) is used.
         samples: first-hit angles of the model's caustics.
         min_points: points a bounce order must keep to count as visible.
         block_px: jackknife block length along the caustic, px.
@@ -454,6 +521,7 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
                 & (np.abs(dense_arc[h] - arc[kk[i], jj[i]]) <= span)
             clean[i] = bool(own.all())
     kk, jj = kk[clean], jj[clean]
+    clean_rows = (np.flatnonzero(clean)[:, None] * len(steps) + np.arange(len(steps))).ravel()
     if len(kk) == 0:
         out["reason"] = "every caustic point of the model is crowded by another caustic"
         return out
@@ -470,6 +538,10 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
     f = F["f2d"][kk, jj]
     ell = F["ell"][kk, jj]
     z = np.where(ok, B / np.maximum(err, 1e-300), 0.0)
+    info = dict(bounce=kk + 1, theta=theta[jj], px=px[kk, jj], amp=amp, err=aerr, f=f, ell=ell,
+                x0=x0, z=z)
+    if details:
+        out["points"] = info
 
     # bright points, and the lit range that matches them best
     bright = np.zeros(len(kk), bool)
@@ -489,7 +561,7 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
         out["reason"] = ("only one bounce order is visible" if usable.sum() == 1
                          else "no bounce order is visible")
         return out
-    mu = np.sqrt(2 * F["rho"][kk, jj] * (hi / s_n[kk, jj]))  # mm, the window's lit edge reach
+    mu = LIT_MARGIN * np.sqrt(2 * F["rho"][kk, jj] * (hi / s_n[kk, jj]))  # mm: the window's reach
     use = usable[kk]
     if parallel:
         cands = np.linspace(0, float(np.max(F["ell"][drawn])), 801)
@@ -502,15 +574,28 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
     top_ = np.flatnonzero(np.asarray(scores) == scores[best])
     lit_param = float(cands[top_[len(top_) // 2]])
     lit = _lit_model(sub, lit_param, mu[None], parallel, inside)[0]
+    # steps in the light (where some leg's lit range ends, the rim's shadow among them)
+    # inside a profile window spoil its amplitude
+    edges = _densify(_lit_edges(g, F, source, lit_param, parallel, inside), to_image)
+    if len(edges):
+        near_edge = cKDTree(edges).query_ball_point(P.reshape(-1, 2)[clean_rows], 2 * sig + 2.0)
+        T = len(steps)
+        lit &= np.array([not any(near_edge[i * T:(i + 1) * T]) for i in range(len(kk))])
     good = ok & use & lit & bright
+    info.update(bright=bright, lit=lit, good=good)
     # (bright: a lit point that is not bright is crowded by something unmodelled)
+
+    H_fixed = height
+    if H_fixed is None and wall_height is not None and not parallel and 0.02 < lit_param < 0.98:
+        H_fixed = float(wall_height) / (1 - lit_param)
 
     # blocks along the caustics for the jackknife
     a = arc[kk, jj]
     block = kk * 100000 + run_id[kk, jj] * 1000 + np.floor(a / block_px).astype(int)
 
     def solve(mask, start=None):
-        return _fit(amp[mask], aerr[mask], kk[mask] + 1, f[mask], ell[mask], parallel, start)
+        return _fit(amp[mask], aerr[mask], kk[mask] + 1, f[mask], ell[mask], parallel, start,
+                    H_fixed)
 
     def visible(mask):
         vis = []
@@ -536,6 +621,7 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
         if new.sum() == good.sum():
             break
         good = new
+        info["good"] = good
         vis = visible(good)
         if len(vis) < 2:
             out["bounces_used"] = [k + 1 for k in vis]
@@ -553,21 +639,34 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
         jack.append(solve(m, start=x)[0])
     jack = np.asarray(jack)
     nb = len(jack)
+    sigma = sigma_h = None
     if nb >= 3:
         sigma = float(np.sqrt((nb - 1) / nb * np.sum((jack - jack.mean()) ** 2)))
-    else:
-        sigma = None
+        # the lamp height: the points of a block are correlated and the factor's small
+        # trends along a caustic are coherent over blocks, which the jackknife misses, so
+        # H is also profiled: the range of r over the heights whose rss stays within
+        # one "block chi^2" of the best (rss scaled to nb - 3 degrees of freedom)
+        if H_fixed is None and not parallel:
+            rs = []
+            limit = rss * (1 + 1 / max(nb - 3, 1))
+            for lh in x[1] + np.linspace(-2.5, 2.5, 41):
+                r_h, _, _, rss_h, _ = _fit(amp[good], aerr[good], kk[good] + 1, f[good],
+                                           ell[good], parallel, (x[0], lh), math.exp(lh))
+                if rss_h <= limit:
+                    rs.append(r_h)
+            if rs:
+                sigma_h = 0.5 * (max(rs) - min(rs))
+                sigma = math.hypot(sigma, sigma_h)
+        sigma = math.hypot(sigma, SYSTEMATIC * r_est)
     if not (np.isfinite(r_est) and r_est > 0):
         out["reason"] = "the fit did not give a finite reflectivity"
         return out
     out.update(value=float(r_est), sigma=sigma if sigma is not None and np.isfinite(sigma) else None,
                bounces_used=[k + 1 for k in vis], height=None if H_est is None else float(H_est),
-               points_used=[int(np.sum(good & (kk == k))) for k in vis], lit_param=lit_param)
+               points_used=[int(np.sum(good & (kk == k))) for k in vis], lit_param=lit_param,
+               sigma_height=sigma_h)
     if out["sigma"] is None:
         out["reason"] = "too few blocks of caustic for a jackknife sigma"
-    if details:
-        out["points"] = dict(bounce=kk + 1, theta=theta[jj], px=px[kk, jj], amp=amp, err=aerr,
-                             f=f, ell=ell, good=good, bright=bright, lit=lit, x0=x0)
     return out
 
 

@@ -1,0 +1,110 @@
+"""Reflectivity from the bounce orders' brightness, on renders with known r.
+
+The geometry handed to the estimator is the scene's truth (wall, source, camera), as the
+fit would hand over its fitted one. Renders: 800 x 800 px, top-down, R = 320 px, PSF
+1.5 px, 16-bit with Poisson and read noise (well under 2%), 2e7 rays, lamp inside below
+the rim (the acceptance's main case). About 3 s per render on 2 cores.
+"""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from caustic_fit import render
+from caustic_fit.imageio import to_luminance
+from caustic_fit.reflectivity import estimate_reflectivity, focusing, geometry, lamp_weight
+
+
+def make_scene(r, bounces=2, rays=20_000_000, seed=3):
+    return render.parse_scene({
+        "cavity": {"kind": "circle", "radius": 40.0},
+        "source": {"kind": "point", "x": 12.0, "y": 6.0, "height": 30.0},
+        "optics": {"reflectivity": r, "bounces": bounces}, "scene": {"wall_height": 70.0},
+        "camera": {"kind": "orthographic", "width": 800, "height": 800, "px_per_mm": 8.0},
+        "sensor": {"psf_sigma_px": 1.5, "bit_depth": 16, "exposure": 0.15,
+                   "full_well": 20000.0, "read_noise": 0.002},
+        "render": {"rays": rays, "seed": seed}})
+
+
+def estimate(scene, bounces=None, **options):
+    res = render.render(scene)
+    lum = to_luminance(res.image, gamma=2.2)
+    cam = scene.camera
+    return estimate_reflectivity(lum, lambda xy: np.asarray(cam.project(jnp.asarray(xy))),
+                                 scene.wall, scene.source,
+                                 scene.bounces if bounces is None else bounces, **options)
+
+
+def no_nan(out):
+    for key, value in out.items():
+        if isinstance(value, float):
+            assert math.isfinite(value), key
+
+
+@pytest.mark.parametrize("r", [0.5, 0.7, 0.9])
+def test_reflectivity_of_an_interior_lamp(r):
+    """|r_est - r| <= 0.05 (the acceptance). Measured on these renders: errors +0.045,
+    +0.024, +0.007 with sigma ~0.045 (the jackknife, the lamp height's share and a 3%
+    systematic floor). sigma must be finite and plausible: between 0.005 and 0.1, and
+    the error within 3 sigma."""
+    out = estimate(make_scene(r))
+    no_nan(out)
+    assert out["reason"] is None
+    assert out["bounces_used"] == [1, 2]
+    assert abs(out["value"] - r) <= 0.05
+    assert 0.005 < out["sigma"] < 0.1
+    assert abs(out["value"] - r) <= 3 * out["sigma"]
+    # the lamp height is fitted on the way (30 mm); loose, it is a by-product
+    assert 15 < out["height"] < 60
+
+
+def test_one_bounce_is_none_with_a_reason():
+    scene = make_scene(0.8, bounces=1, rays=8_000_000)
+    res = render.render(scene)
+    lum = to_luminance(res.image, gamma=2.2)
+    cam = scene.camera
+    to_image = lambda xy: np.asarray(cam.project(jnp.asarray(xy)))  # noqa: E731
+    one = estimate_reflectivity(lum, to_image, scene.wall, scene.source, 1)
+    assert one["value"] is None and one["sigma"] is None
+    assert "only one bounce" in one["reason"]
+    # a model with two orders on a photo that shows one: the second is not visible
+    two = estimate_reflectivity(lum, to_image, scene.wall, scene.source, 2)
+    no_nan(two)
+    assert two["value"] is None and two["sigma"] is None
+    assert "one bounce order" in two["reason"] or "no bounce order" in two["reason"]
+
+
+def test_bad_input_is_none_not_nan():
+    scene = make_scene(0.8, rays=1000)
+    cam = scene.camera
+    to_image = lambda xy: np.asarray(cam.project(jnp.asarray(xy)))  # noqa: E731
+    lum = np.zeros((800, 800), np.float32)
+    lum[0, 0] = np.nan
+    out = estimate_reflectivity(lum, to_image, scene.wall, scene.source, 2)
+    assert out["value"] is None and out["reason"]
+    flat = np.full((800, 800), 0.1, np.float32)
+    out = estimate_reflectivity(flat, to_image, scene.wall, scene.source, 2)
+    no_nan(out)
+    assert out["value"] is None and out["reason"]
+
+
+def test_focusing_factor_is_parametrisation_free_and_matches_a_circle():
+    """The factor sqrt(2) |dphi/dtheta| / sqrt(|beta'| |s'|) on a circle with a lamp at the
+    centre: every ray returns through the centre, the caustic degenerates; off-centre it
+    must be finite and positive on the drawn points, with |dl/ds| = 1 along the caustic
+    (the string property the lit margins use)."""
+    scene = make_scene(0.8, rays=1000)
+    theta, g = geometry(scene.wall, scene.source, 2, samples=1024)
+    F = focusing(g, scene.source, scene.wall)
+    drawn = g["drawn"]
+    assert np.all(np.isfinite(F["f2d"][drawn])) and np.all(F["f2d"][drawn] > 0)
+    for k in range(2):
+        idx = np.flatnonzero(drawn[k][:-1] & drawn[k][1:] & (F["rho"][k][:-1] > 2)
+                             & (F["rho"][k][1:] > 2))
+        ds = np.hypot(*(g["points"][k, idx + 1] - g["points"][k, idx]).T)
+        dl = np.abs(F["ell"][k, idx + 1] - F["ell"][k, idx])
+        ok = ds > 1e-3
+        assert np.median(np.abs(dl[ok] / ds[ok] - 1)) < 0.02
+    assert lamp_weight(np.array([30.0]), 30.0)[0] == pytest.approx(30 * 30 / (1800 ** 1.5))
