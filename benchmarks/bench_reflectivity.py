@@ -70,7 +70,8 @@ def main():
             pulls.append(pull)
             h = "-" if e["height"] is None else f"{e['height']:.0f}"
             print(f"{label:<22} {r:4.2f} {e['value']:7.3f} +- {e['sigma']:5.3f} {pull:6.2f} "
-                  f"{h:>7}  {e['bounces_used']} {e['points_used']}  ({time.perf_counter() - t:.0f} s)",
+                  f"{h:>7}  {e['bounces_used']} {e['points_used']}  "
+                  f"({time.perf_counter() - t:.0f} s)",
                   flush=True)
     if pulls:
         print(f"rms pull over {len(pulls)} cases: {np.sqrt(np.mean(np.square(pulls))):.2f}")

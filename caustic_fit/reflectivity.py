@@ -71,12 +71,30 @@ What is unknown and how it is handled
 
 The fit. For the kept points, B_i = c r^k_i m_i(H) by weighted least squares (weights the
 profile fits' formal errors; c profiled out, r and H by a grid then Nelder-Mead), with
-outliers (crossings of shadow edges, higher orders the model has not got) rejected at 4
-robust sigmas. sigma of r is the delete-one-block jackknife over blocks of about 40 px of
-caustic (neighbouring points share pixels, so points are not independent). A bounce
-order counts as visible when it keeps at least ``min_points`` points in at least two
-blocks; with fewer than two visible orders r is not measurable: value None, with the
-reason.
+outliers (crossings of unmodelled edges, higher orders the model has not got) rejected at
+4 robust sigmas. sigma of r is the quadrature sum of (a) the delete-one-block jackknife
+over blocks of about 40 px of caustic (neighbouring points share pixels, so points are
+not independent), (b) for a lamp of unknown height, half the range of r over the heights
+whose rss stays within one block-chi^2 of the best, and (c) a 3% systematic floor (the
+accuracy to which the bounce ratio of the factor was verified). A bounce order counts as
+visible when it keeps at least ``min_points`` points in at least two blocks; with fewer
+than two visible orders r is not measurable: value None, with the reason.
+
+Points are also left out when a step of the light field crosses their window: the ends of
+each leg's lit range (leg 0 from the lamp to the first hit, leg j along r_j) land on the
+floor along curves (the rim's shadow, the edges of each order's lit region), computed
+from the model with the matched lit parameter.
+
+Measured (benchmarks/bench_reflectivity.py: 800 px, R = 320 px, PSF 1.5 px, 2e7 rays, two
+bounces, truth geometry), r_est +- sigma for r = 0.5 / 0.7 / 0.9:
+  lamp inside (H = 30 fitted):  0.545 +- 0.049, 0.724 +- 0.045, 0.907 +- 0.060
+  sun at 40 degrees:            0.512 +- 0.016, 0.710 +- 0.021, 0.896 +- 0.027
+  lamp outside, H fitted:       0.475 +- 0.016, 0.658 +- 0.021, 0.853 +- 0.028
+  lamp outside, rim D known:    0.510 +- 0.015, 0.713 +- 0.022, 0.914 +- 0.028
+(rms pull over the 12 cases 1.00)
+The outside lamp with a free H is the weak case: H comes out ~180 mm for 160 (the path
+lengths are close to H, where w depends on H most, and the factor's ~3% trends along
+bounce 1 pull it), r 0.03-0.05 low at 1.5-2 sigma. Knowing the rim height (or H) fixes it.
 """
 
 import math
@@ -214,7 +232,8 @@ def _fit_profiles(lum, p, n, sigma, lo, hi):
     tau = np.arange(lo, hi + 1e-9, 0.5)
     q = p[:, None, :] + tau[None, :, None] * n[:, None, :]
     prof = np.concatenate([
-        cv2.remap(lum, q[i:i + 30000, :, 0].astype(np.float32), q[i:i + 30000, :, 1].astype(np.float32),
+        cv2.remap(lum, q[i:i + 30000, :, 0].astype(np.float32),
+                  q[i:i + 30000, :, 1].astype(np.float32),
                   cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT) for i in range(0, len(p), 30000)]
     ).astype(float) if len(p) else np.zeros((0, tau.size))
     T = tau.size
@@ -464,7 +483,8 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
             # of a drawn run count too (a cusp, the wall, or where the model stops drawing)
             sgn = np.sign(F["s1"][k, a:b])
             ends = np.flatnonzero(sgn[1:] != sgn[:-1])
-            marks = np.concatenate([arc[k, a + ends], arc[k, a + ends + 1], [arc[k, a], arc[k, b - 1]]])
+            marks = np.concatenate([arc[k, a + ends], arc[k, a + ends + 1],
+                                    [arc[k, a], arc[k, b - 1]]])
             cusp_dist[k, a:b] = np.min(np.abs(arc[k, a:b, None] - marks[None, :]), axis=1)
 
     # the PSF width
@@ -661,7 +681,8 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
     if not (np.isfinite(r_est) and r_est > 0):
         out["reason"] = "the fit did not give a finite reflectivity"
         return out
-    out.update(value=float(r_est), sigma=sigma if sigma is not None and np.isfinite(sigma) else None,
+    sigma = sigma if sigma is not None and np.isfinite(sigma) else None
+    out.update(value=float(r_est), sigma=sigma,
                bounces_used=[k + 1 for k in vis], height=None if H_est is None else float(H_est),
                points_used=[int(np.sum(good & (kk == k))) for k in vis], lit_param=lit_param,
                sigma_height=sigma_h)
