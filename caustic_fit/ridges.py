@@ -49,7 +49,8 @@ from caustic_fit.io import InputError, RunError
 
 PEAK_OFFSET = 0.765  # argmax of g, in units of sigma: the bias of an uncorrected ridge point
 SCALES = (1.0, 1.6, 2.5)  # px; Hessian scales (PSF widths ~0.8-2 px and somewhat beyond)
-_CHUNK = 128  # points per block of the profile fits
+_STRIP = 32  # image rows per block of the scale-space pass
+_CHUNK = 64  # points per block of the profile fits (BLAS stays single-threaded)
 REL_LOW, REL_HIGH, REL_PERCENTILE = 0.02, 0.1, 99.0  # relative threshold floors (extract_ridges)
 _WHITE_MEDIAN = 1.0  # median Hessian SNR (best scale) of pure white noise
 MIN_LENGTH = 15.0  # px: shortest polyline kept
@@ -119,20 +120,79 @@ def estimate_noise(image, mask=None):
     return float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(6))
 
 
-def _hessian_strength(blurred):
-    """-lambda_min of the Hessian (central differences) of a blurred image, float32."""
-    k2 = np.array([1, -2, 1], np.float32)
-    k1 = np.array([-0.5, 0, 0.5], np.float32)
-    k0 = np.array([1], np.float32)
-    gxx = cv2.sepFilter2D(blurred, cv2.CV_32F, k2, k0, borderType=cv2.BORDER_REFLECT)
-    gyy = cv2.sepFilter2D(blurred, cv2.CV_32F, k0, k2, borderType=cv2.BORDER_REFLECT)
-    gxy = cv2.sepFilter2D(blurred, cv2.CV_32F, k1, k1, borderType=cv2.BORDER_REFLECT)
-    half = cv2.subtract(gxx, gyy)
-    half *= 0.5
-    root = cv2.magnitude(half, gxy)
-    mean = cv2.add(gxx, gyy)
-    mean *= -0.5
-    return cv2.add(mean, root)  # -lambda_min = -(gxx + gyy)/2 + sqrt(((gxx-gyy)/2)^2 + gxy^2)
+def _padded(img, r0, r1, c0, c1):
+    """img[r0 - 1:r1 + 1, c0 - 1:c1 + 1], reflected (BORDER_REFLECT) beyond the image."""
+    H, W = img.shape
+    a, b, c, d = max(r0 - 1, 0), min(r1 + 1, H), max(c0 - 1, 0), min(c1 + 1, W)
+    sub = img[a:b, c:d]
+    pad = (a - r0 + 1, r1 + 1 - b, c - c0 + 1, c1 + 1 - d)
+    return cv2.copyMakeBorder(sub, *pad, cv2.BORDER_REFLECT) if any(pad) else sub
+
+
+def _ridge_strength(P):
+    """-lambda_min of the Hessian (central differences) inside a 1-px padded block P."""
+    c = P[1:-1, 1:-1]
+    gxx = cv2.scaleAdd(c, -2.0, cv2.add(P[1:-1, 2:], P[1:-1, :-2]))
+    gyy = cv2.scaleAdd(c, -2.0, cv2.add(P[2:, 1:-1], P[:-2, 1:-1]))
+    gxy = cv2.add(cv2.subtract(P[2:, 2:], P[2:, :-2]), cv2.subtract(P[:-2, :-2], P[:-2, 2:]))
+    root = cv2.magnitude(cv2.addWeighted(gxx, 0.5, gyy, -0.5, 0.0), gxy * np.float32(0.25))
+    # -lambda_min = -(gxx + gyy)/2 + sqrt(((gxx - gyy)/2)^2 + gxy^2)
+    return cv2.scaleAdd(cv2.add(gxx, gyy), -0.5, root)
+
+
+def _best_scale(roi, mask, scales, noise, limit=400_000):
+    """Hessian signal-to-noise ratio at each pixel's best scale (module docstring, step 1).
+
+    Works in blocks of rows, on the columns the mask reaches in each: the per-pixel
+    arithmetic then stays in the cache, and no full-size temporaries are made.
+
+    Arguments:
+        roi: (H, W) float32 linear luminance.
+        mask: (H, W) bool, the pixels that matter (the rest of the output is 0).
+        scales: Hessian scales, px. noise: the image's noise std.
+        limit: at most about this many masked pixels in ``sample``.
+
+    Returns:
+        (snr (H, W) float32; which (H, W) uint8, the index of each pixel's best scale;
+        blurred, a list of (H, W) float32 images, ``roi`` blurred at each scale; sample,
+        snr at every k-th masked pixel in row-major order, k = max(1, count // limit)
+        where the count exceeds ``limit``).
+    """
+    H, W = roi.shape
+    blurred = [cv2.GaussianBlur(roi, (0, 0), s, borderType=cv2.BORDER_REFLECT) for s in scales]
+    snr = np.zeros((H, W), np.float32)
+    which = np.zeros((H, W), np.uint8)
+    rows = np.flatnonzero(mask.any(1))
+    total = int(np.count_nonzero(mask))
+    step = total // limit if total > limit else 1
+    k_snr = [np.float32(s ** 3 / (_NOISE_GAIN * noise)) for s in scales]  # SNR at scale s
+    k_str = [np.float32(s ** -1.5) for s in scales]  # s^1.5 * (-lambda), in noise units
+    seen, sample = 0, []
+    for y0 in range(rows[0] if len(rows) else H, rows[-1] + 1 if len(rows) else H, _STRIP):
+        y1 = min(y0 + _STRIP, rows[-1] + 1)
+        ms = mask[y0:y1]
+        cols = np.flatnonzero(ms.any(0))
+        if len(cols) == 0:
+            continue
+        x0, x1 = cols[0], cols[-1] + 1
+        for i, b in enumerate(blurred):
+            s_i = _ridge_strength(_padded(b, y0, y1, x0, x1))
+            s_i *= k_snr[i]
+            st = s_i * k_str[i]
+            if i == 0:
+                best, best_snr, wh = st, s_i, np.zeros(st.shape, np.uint8)
+            else:
+                up = st > best
+                np.copyto(best, st, where=up)
+                np.copyto(best_snr, s_i, where=up)
+                wh[up] = i
+        snr[y0:y1, x0:x1] = best_snr
+        which[y0:y1, x0:x1] = wh
+        vals = best_snr[ms[:, x0:x1]]
+        sample.append(vals[(-seen) % step::step])
+        seen += len(vals)
+    sample = np.concatenate(sample) if sample else np.zeros(0, np.float32)
+    return snr, which, blurred, sample
 
 
 def _sparse_hessian(blurred, r, c):
@@ -175,13 +235,6 @@ def _arc_length(pts):
     return float(np.hypot(*np.diff(pts, axis=0).T).sum()) if len(pts) > 1 else 0.0
 
 
-def _sample_profiles(image, p, n, tau):
-    """Image values at p + tau n: (N, T) float32 (bilinear)."""
-    q = p[:, None, :] + tau[None, :, None] * n[:, None, :]
-    return cv2.remap(image, q[..., 0].astype(np.float32), q[..., 1].astype(np.float32),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-
-
 def _parabola_min(values, grid):
     """Per row, the grid position of the minimum refined by a parabola through 3 points."""
     k = np.clip(np.argmin(values, axis=1), 1, values.shape[1] - 2)
@@ -196,31 +249,64 @@ def _parabola_min(values, grid):
 def _fit_profiles(image, p, n, width, polylines, correct_bias, symmetric_ratio):
     """Lit side, sigma and caustic position along the normal (module docstring, step 4).
 
-    Returns (position (N, 2), normal to the lit side (N, 2), sigma (N,), ok (N,) bool).
+    Arguments:
+        image: (H, W) float32 luminance the points were found in.
+        p: (N, 2) Steger points (u, v), px. n: (N, 2) their unit normals.
+        width: (N,) half-width of each point's profile window, px (a few distinct values,
+            one per Hessian scale).
+        polylines: disjoint index arrays into the points, one per polyline.
+        correct_bias, symmetric_ratio: as in ``extract_ridges``.
+
+    Returns:
+        (position (N, 2), normal to the lit side (N, 2), sigma (N,), ok (N,) bool).
     """
     N = len(p)
-    tau = np.linspace(-1.0, 1.0, 33)[None, :] * width[:, None]  # (N, T), per-point window
-    q = (p[:, None, :] + tau[..., None] * n[:, None, :]).astype(np.float32)
-    prof = np.concatenate([  # remap takes fewer than 32767 rows at a time
-        cv2.remap(image, q[i:i + 30000, :, 0], q[i:i + 30000, :, 1], cv2.INTER_LINEAR,
-                  borderMode=cv2.BORDER_REFLECT) for i in range(0, N, 30000)]).astype(np.float64)
+    grid = np.linspace(-1.0, 1.0, 33)
     sig_grid = np.geomspace(0.35, 4.0, 12)  # px
     shifts = np.linspace(-0.8, 0.8, 9)  # px: where the maximum may sit around the Steger point
-    S, D = np.meshgrid(sig_grid, shifts, indexing="ij")
-    sig = np.broadcast_to(S.ravel(), (N, S.size))
-    rows = np.arange(N)
+    S, D = (z.ravel() for z in np.meshgrid(sig_grid, shifts, indexing="ij"))
+    Wg, Dg = (z.ravel() for z in np.meshgrid(np.geomspace(0.5, 4.0, 7), shifts, indexing="ij"))
+    col = np.empty((2, N, len(sig_grid)))  # per side: rss over sigma at the best shift
+    rss_min = np.empty((2, N))
+    rss_g = np.empty(N)
+    yp_all, yy_all, bases = np.empty((N, len(grid))), np.empty(N), {}
+    # the candidate shapes depend on a point only through its window, which is one of a
+    # few widths: per width all points share them and the fits are matrix products. Blocks
+    # of points keep the (points, candidates) arrays small: large temporaries cost more in
+    # fresh memory than in arithmetic on this machine
+    order = np.argsort(width, kind="stable")
+    for w in np.unique(width):
+        tw = grid * w
+        bases[w] = basis = _background_basis(tw)
+        shapes = [caustic_profile(side * (tw[None, :] - (D - side * PEAK_OFFSET * S)[:, None])
+                                  / S[:, None]) for side in (1.0, -1.0)]
+        u = (tw[None, :] - Dg[:, None]) / Wg[:, None]
+        gauss = np.exp(-0.5 * u * u)
+        group = order[np.searchsorted(width[order], w, "left"):
+                      np.searchsorted(width[order], w, "right")]
+        for i in range(0, len(group), _CHUNK):
+            sel = group[i:i + _CHUNK]
+            q = (p[sel, None, :] + tw[None, :, None] * n[sel, None, :]).astype(np.float32)
+            prof = cv2.remap(image, q[..., 0], q[..., 1], cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REFLECT).astype(np.float64)
+            yp_all[sel] = yp = prof - (prof @ basis.T) @ basis
+            yy_all[sel] = yy = np.einsum("nt,nt->n", yp, yp)
+            rows = np.arange(len(sel))
+            for k, h in enumerate(shapes):
+                rss, A = _fit_shapes(yp, yy, h, basis)
+                rss = np.where(A > 0, rss, np.inf).reshape(len(sel), len(sig_grid), len(shifts))
+                ks, kd = np.unravel_index(np.argmin(rss.reshape(len(sel), -1), axis=1),
+                                          rss.shape[1:])  # a caustic is bright: A > 0
+                rss_min[k, sel] = rss[rows, ks, kd]
+                col[k, sel] = rss[rows, :, kd]
+            rss, A = _fit_shapes(yp, yy, gauss, basis)
+            rss_g[sel] = np.where(A > 0, rss, np.inf).min(axis=1)
     best = None
-    for side in (1.0, -1.0):
-        x0 = -side * PEAK_OFFSET * sig + D.ravel()[None, :]
-        rss, A = _fit_rows(prof, tau, x0, sig, side)
-        rss = np.where(A > 0, rss, np.inf).reshape(N, *S.shape)  # a caustic is bright: A > 0
-        k = np.argmin(rss.reshape(N, -1), axis=1)
-        ks, kd = np.unravel_index(k, S.shape)
+    for k, side in enumerate((1.0, -1.0)):
         # refine sigma by a parabola in log sigma through the best shift's column
-        col = rss[rows, :, kd]
-        col = np.where(np.isfinite(col), col, np.nanmax(np.where(np.isfinite(col), col, 0)) + 1)
-        logs = _parabola_min(col, np.log(sig_grid))
-        cand = [rss[rows, ks, kd], np.full(N, side), np.exp(logs)]
+        c = col[k]
+        c = np.where(np.isfinite(c), c, np.nanmax(np.where(np.isfinite(c), c, 0)) + 1)
+        cand = [rss_min[k], np.full(N, side), np.exp(_parabola_min(c, np.log(sig_grid)))]
         if best is None:
             best = cand
         else:
@@ -230,26 +316,49 @@ def _fit_profiles(image, p, n, width, polylines, correct_bias, symmetric_ratio):
     ok = np.isfinite(rss0)
     # a fold is one-sided: where a symmetric bump fits clearly better (the streak beyond a
     # cusp, a glint's flank, a thin bright line that is no caustic) the point is rejected
-    widths = np.geomspace(0.5, 4.0, 7)
-    Wg, Dg = np.meshgrid(widths, shifts, indexing="ij")
-    rss_g = np.empty(N)
-    for i in range(0, N, _CHUNK):
-        j = slice(i, i + _CHUNK)
-        u = (tau[j, None, :] - Dg.ravel()[None, :, None]) / Wg.ravel()[None, :, None]
-        r_, A_ = _fit_basis(prof[j], tau[j], np.exp(-0.5 * u * u))
-        rss_g[j] = np.where(A_ > 0, r_, np.inf).min(axis=1)
     ok &= rss0 <= symmetric_ratio * rss_g
     # one width per polyline: the median is stable where single fits are noisy
     sig_line = sigma.copy()
-    for line in polylines:
-        good = line[ok[line]]
-        if len(good):
-            sig_line[line] = np.median(sigma[good])
-    # refit x0 with sigma fixed, on a fine grid, then a parabola
+    ids = np.concatenate(polylines)
+    line = np.repeat(np.arange(len(polylines)), [len(ln) for ln in polylines])
+    good = ok[ids]
+    ids_g, line_g = ids[good], line[good]
+    srt = np.lexsort((sigma[ids_g], line_g))
+    vals, lab = sigma[ids_g][srt], line_g[srt]
+    count = np.bincount(lab, minlength=len(polylines))
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    has = count > 0
+    lo = start + (count - 1) // 2
+    hi = start + count // 2
+    med = np.zeros(len(polylines))
+    med[has] = (vals[lo[has]] + vals[hi[has]]) / 2
+    sig_line[ids[has[line]]] = med[line[has[line]]]
+    # refit x0 with sigma fixed, on a fine grid, then a parabola; only where the point is
+    # still kept (the others are dropped whatever their fit)
     fine = np.linspace(-1.2, 1.2, 25)
-    x0c = -side[:, None] * PEAK_OFFSET * sig_line[:, None] + fine[None, :]
-    sigc = np.broadcast_to(sig_line[:, None], x0c.shape)
-    rss_p, A_p = _fit_rows(prof, tau, x0c, sigc, side[:, None])
+    idx = np.flatnonzero(ok)
+    rss_p = np.zeros((N, len(fine)))
+    A_p = np.zeros((N, len(fine)))
+    # the shapes depend on (window, side, sigma): one set per polyline, side and scale,
+    # shared by many points, unless the lines are short (then per-point shapes are cheaper)
+    key = np.stack([width[idx], side[idx], sig_line[idx]], 1)
+    groups, inv = np.unique(key, axis=0, return_inverse=True)
+    if len(groups) <= len(idx) // 8:
+        srt = np.argsort(inv.ravel(), kind="stable")
+        bounds = np.searchsorted(inv.ravel()[srt], np.arange(len(groups) + 1))
+        for (w, sd, sg), a, b in zip(groups, bounds[:-1], bounds[1:]):
+            sel = idx[srt[a:b]]
+            h = caustic_profile(sd * (grid[None, :] * w - fine[:, None]) / sg + PEAK_OFFSET)
+            rss_p[sel], A_p[sel] = _fit_shapes(yp_all[sel], yy_all[sel], h, bases[w])
+    else:
+        for w, basis in bases.items():
+            sw = idx[width[idx] == w]
+            for i in range(0, len(sw), _CHUNK):
+                sel = sw[i:i + _CHUNK]
+                u = (side[sel, None, None] * (grid[None, None, :] * w - fine[None, :, None])
+                     / sig_line[sel, None, None] + PEAK_OFFSET)
+                rss_p[sel], A_p[sel] = _fit_shapes(yp_all[sel], yy_all[sel],
+                                                   caustic_profile(u), basis)
     rss_p = np.where(A_p > 0, rss_p, np.inf)
     k = np.argmin(rss_p, axis=1)
     # a minimum at the end of the grid (or none) is not a caustic profile
@@ -262,35 +371,30 @@ def _fit_profiles(image, p, n, width, polylines, correct_bias, symmetric_ratio):
     return pos, n * side[:, None], sig_line, ok
 
 
-def _fit_rows(prof, tau, x0, sigma, side):
-    """Fit the fold profile with x0, sigma (N, K) candidates on per-point grids tau (N, T)."""
-    side = np.broadcast_to(side, x0.shape)
-    sigma = np.broadcast_to(sigma, x0.shape)
-    rss, A = np.empty(x0.shape), np.empty(x0.shape)
-    for i in range(0, len(x0), _CHUNK):  # chunks: the (n, K, T) arrays stay in the cache
-        j = slice(i, i + _CHUNK)
-        u = side[j, :, None] * (tau[j, None, :] - x0[j, :, None]) / sigma[j, :, None]
-        rss[j], A[j] = _fit_basis(prof[j], tau[j], caustic_profile(u))
-    return rss, A
+def _background_basis(tau):
+    """Orthonormal basis (2, T) of the linear background B0 + B1 tau on a grid tau (T,)."""
+    t = tau - tau.mean()
+    return np.stack([np.full_like(t, 1 / np.sqrt(len(t))), t / np.linalg.norm(t)])
 
 
-def _fit_basis(prof, tau, h):
-    """Least squares of prof (N, T) by B0 + B1 tau + A h for each of K shapes h (N, K, T).
+def _fit_shapes(yp, yy, h, basis):
+    """Least squares of profiles by B0 + B1 tau + A h, for K shapes per profile.
 
-    Returns (rss (N, K), A (N, K)).
+    Arguments:
+        yp: (N, T) profiles less their linear background (orthogonal to ``basis``).
+        yy: (N,) their squared norms.
+        h: (K, T) shapes shared by all rows, or (N, K, T) shapes per row, on the rows'
+            common grid.
+        basis: (2, T) orthonormal background basis (``_background_basis``).
+
+    Returns:
+        (rss (N, K), A (N, K)).
     """
-    t = tau - tau.mean(axis=1, keepdims=True)
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
-    one = np.full_like(t, 1 / np.sqrt(t.shape[1]))
-    # remove the linear background (orthonormal basis [one, t] per point)
-    hp = h - np.einsum("nkt,nt->nk", h, one)[..., None] * one[:, None, :] \
-        - np.einsum("nkt,nt->nk", h, t)[..., None] * t[:, None, :]
-    yp = prof - (prof * one).sum(1, keepdims=True) * one - (prof * t).sum(1, keepdims=True) * t
-    hh = np.einsum("nkt,nkt->nk", hp, hp)
-    hy = np.einsum("nkt,nt->nk", hp, yp)
+    hp = h - (h @ basis.T) @ basis
+    hh = np.einsum("...kt,...kt->...k", hp, hp)
+    hy = yp @ hp.T if hp.ndim == 2 else np.matmul(hp, yp[:, :, None])[..., 0]
     A = hy / np.maximum(hh, 1e-30)
-    rss = (yp * yp).sum(1)[:, None] - A * hy
-    return rss, A
+    return yy[:, None] - A * hy, A
 
 
 def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_ratio=0.5,
@@ -359,29 +463,11 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
     if noise is None:
         noise = estimate_noise(roi, roi_mask)
     noise = max(float(noise), 1e-6 * max(float(roi.max()), 1e-12))
-    best = None
-    blurred = []
-    for i, s in enumerate(scales):
-        b = cv2.GaussianBlur(roi, (0, 0), s, borderType=cv2.BORDER_REFLECT)
-        blurred.append(b)
-        snr = _hessian_strength(b)
-        snr *= np.float32(s ** 3 / (_NOISE_GAIN * noise))  # SNR at this scale
-        strength = snr * np.float32(s ** -1.5)  # s^1.5 * (-lambda), in noise units
-        if best is None:
-            best, best_snr = strength, snr
-            which = np.zeros(roi.shape, np.uint8)
-        else:
-            up = strength > best
-            best = np.where(up, strength, best)
-            best_snr = np.where(up, snr, best_snr)
-            which[up] = i
+    best_snr, which, blurred, sel = _best_scale(roi, roi_mask, scales, noise)
     if adapt_noise:
         # the median SNR over the mask is about 1 for white noise (measured on renders:
         # 0.9-1.0); compression and texture make it several times larger: raise the noise
         # level by that factor (never lower it)
-        sel = best_snr[roi_mask]
-        if sel.size > 400_000:
-            sel = sel[:: sel.size // 400_000]
         factor = max(1.0, float(np.median(sel)) / _WHITE_MEDIAN) if sel.size else 1.0
         if factor > 1.0:
             best_snr /= np.float32(factor)
@@ -440,10 +526,9 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
         return empty
     ridge[:] = 0
     ridge[r, c] = 1
-    index = np.full(roi.size, -1, np.int64)
-    Wr = roi.shape[1]
-    index[r.astype(np.int64) * Wr + c] = np.arange(len(r))
-    lines = [index[ids] for ids in _link(ridge)]
+    # (r, c) are in row-major order (np.nonzero, then subsets): their flat ids are sorted
+    flat = r.astype(np.int64) * roi.shape[1] + c
+    lines = [np.searchsorted(flat, ids) for ids in _link(ridge)]
     lines = [ln for ln in lines if len(ln) >= min_points]
     if not lines:
         return empty
