@@ -193,19 +193,32 @@ def _batch_score(params, pts, grad, tol):
     """Saturated coverage of K ellipses by edge points: sum over 72 sectors of
     min(count, cap) / (72 cap), cap the count a fully supported sector would hold."""
     u0, v0, a, b, t = (z[:, None] for z in params)
-    du, dv = pts[None, :, 0] - u0, pts[None, :, 1] - v0
     c, s = np.cos(t), np.sin(t)
+    # a float32 pass without roots or divisions finds the few (ellipse, point) pairs that
+    # can be inliers (a margin far above its rounding); the exact tests run on those only
+    f32 = np.float32
+    du, dv = pts[None, :, 0].astype(f32) - u0.astype(f32), pts[None, :, 1].astype(f32) - v0.astype(f32)
+    c32, s32 = c.astype(f32), s.astype(f32)
+    x, y = du * c32 + dv * s32, dv * c32 - du * s32
+    xa, yb = x * (1 / a ** 2).astype(f32), y * (1 / b ** 2).astype(f32)
+    f = x * xa + y * yb - 1
+    near = f * f < (xa * xa + yb * yb) * f32(4 * (tol * 1.01 + 1e-3) ** 2)
+    k, j = np.nonzero(near)
+    a, b, c, s = a[k, 0], b[k, 0], c[k, 0], s[k, 0]
+    du, dv = pts[j, 0] - u0[k, 0], pts[j, 1] - v0[k, 0]
     x, y = du * c + dv * s, -du * s + dv * c
     gx, gy = 2 * x / a ** 2, 2 * y / b ** 2
     gn = np.maximum(np.hypot(gx, gy), 1e-12)
-    dist = np.abs((x / a) ** 2 + (y / b) ** 2 - 1) / gn
+    dist = np.abs((x / a) ** 2 + (y / b) ** 2 - 1) / gn  # Sampson distance
     nu, nv = (gx * c - gy * s) / gn, (gx * s + gy * c) / gn
-    inl = (dist < tol) & (np.abs(nu * grad[None, :, 0] + nv * grad[None, :, 1]) > 0.866)
-    sec = ((np.arctan2(y / b, x / a) + np.pi) * (SECTORS / (2 * np.pi))).astype(np.int64)
-    sec = np.clip(sec, 0, SECTORS - 1) + SECTORS * np.arange(len(u0))[:, None]
-    counts = np.bincount(sec[inl], minlength=SECTORS * len(u0)).reshape(len(u0), SECTORS)
+    inl = (dist < tol) & (np.abs(nu * grad[j, 0] + nv * grad[j, 1]) > 0.866)
+    sec = ((np.arctan2(y[inl] / b[inl], x[inl] / a[inl]) + np.pi)
+           * (SECTORS / (2 * np.pi))).astype(np.int64)
+    sec = np.clip(sec, 0, SECTORS - 1) + SECTORS * k[inl]
+    counts = np.bincount(sec, minlength=SECTORS * len(u0)).reshape(len(u0), SECTORS)
     # edge density: points per px of perimeter in the subsample
-    per = np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))[:, 0]
+    a, b = params[2], params[3]
+    per = np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))
     cap = np.maximum(per / SECTORS * _DENSITY[0], 1.0)
     return np.minimum(counts, cap[:, None]).sum(1) / (SECTORS * cap)
 
@@ -286,6 +299,49 @@ def choose_plane(cands, cavity_aspect=1.0):
     return pick
 
 
+def _blurred_profiles(lum, q, sigma, block_px=48.0):
+    """Cubic samples of ``lum`` blurred by a Gaussian of ``sigma`` px at points q.
+
+    The same values as blurring the whole image (OpenCV's default border) and sampling it
+    with ``cv2.remap`` (BORDER_REFLECT), but only crops around runs of consecutive rows of
+    q are blurred: on a 12 MP photo the outline's samples touch a few percent of it.
+
+    Arguments:
+        lum: (H, W) float32 image. q: (n, T, 2) sample points (u, v), px, each row a short
+            segment, consecutive rows close together (normals along a curve).
+        block_px: about how far (px) the first points of a run of rows may spread.
+
+    Returns:
+        (n, T) float32 samples.
+    """
+    H, W = lum.shape
+    q32 = q.astype(np.float32)
+    n = len(q32)
+    r = (int(round(sigma * 8 + 1)) | 1) // 2  # OpenCV's kernel radius for float images
+    m = r + 4  # the blur's reach and the cubic kernel's 4 x 4 support
+    spread = np.linalg.norm(np.diff(q32[:, 0], axis=0), axis=1).mean() if n > 1 else 1.0
+    run = int(np.clip(block_px / max(spread, 1e-6), 1, n))
+    out = np.empty(q32.shape[:2], np.float32)
+    for i in range(0, n, run):
+        g = q32[i:i + run]
+        lo, hi = g.reshape(-1, 2).min(0), g.reshape(-1, 2).max(0)
+        box = []
+        for lo_, hi_, size in ((lo[0], hi[0], W), (lo[1], hi[1], H)):
+            a, b = int(np.floor(lo_)) - m, int(np.ceil(hi_)) + m + 1
+            # beyond the image the samples are reflected: the crop must reach the image's
+            # edge there and cover the reflected positions
+            if lo_ < m:
+                a, b = 0, max(b, int(np.ceil(-lo_)) + m + 1)
+            if hi_ > size - 1 - m:
+                a, b = min(a, int(np.floor(2 * size - 1 - hi_)) - m), size
+            box.append((max(a, 0), min(b, size)))
+        (x0, x1), (y0, y1) = box
+        crop = cv2.GaussianBlur(np.ascontiguousarray(lum[y0:y1, x0:x1]), (0, 0), sigma)
+        out[i:i + run] = cv2.remap(crop, g[..., 0] - np.float32(x0), g[..., 1] - np.float32(y0),
+                                   cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    return out
+
+
 def refine(lum, ell, half_px=None, n=720):
     """Subpixel outline: strongest gradient along ``n`` normals, then a robust ellipse fit.
 
@@ -299,13 +355,11 @@ def refine(lum, ell, half_px=None, n=720):
     half = half_px or max(3.0, 0.012 * ell.axes[0])
     # linear light: the blurred step's steepest point is the edge itself (a compressed
     # image would move it toward the dark side)
-    g = cv2.GaussianBlur(np.asarray(lum, np.float32), (0, 0), 0.7)
     p, nrm = ell.points(n)
     step = 0.25
     t = np.arange(-half, half + step / 2, step)
     q = p[:, None, :] + t[None, :, None] * nrm[:, None, :]
-    prof = cv2.remap(g, q[..., 0].astype(np.float32), q[..., 1].astype(np.float32),
-                     cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    prof = _blurred_profiles(np.asarray(lum, np.float32), q, 0.7)
     d = np.abs(np.gradient(prof, step, axis=1))
     k = np.clip(np.argmax(d, axis=1), 1, len(t) - 2)
     rows = np.arange(n)

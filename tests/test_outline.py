@@ -44,3 +44,22 @@ def test_plane_map_sends_the_footprint_onto_the_outline():
                    40 * np.cos(th) * np.sin(R) + 30 * np.sin(th) * np.cos(R)], 1)
     np.testing.assert_allclose(e.gauge(m.to_image(xy)), 1, atol=2e-3)
     np.testing.assert_allclose(m.to_plane(m.to_image(xy)), xy, atol=1e-9)
+
+
+def test_refine_profiles_match_the_whole_image_blur():
+    """The cropped blurs of ``refine`` give the samples of a blur of the whole image, also
+    where the normals leave the image (reflected there)."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    img = rng.random((300, 400), dtype=np.float32)
+    for e in [outline.ImageEllipse.make((200, 150), (190, 140), 10),
+              outline.ImageEllipse.make((205, 150), (210, 160), 30),
+              outline.ImageEllipse.make((30, 40), (20, 15), 0)]:
+        p, n = e.points(720)
+        t = np.arange(-12, 12.1, 0.25)
+        q = p[:, None, :] + t[None, :, None] * n[:, None, :]
+        ref = cv2.remap(cv2.GaussianBlur(img, (0, 0), 0.7), q[..., 0].astype(np.float32),
+                        q[..., 1].astype(np.float32), cv2.INTER_CUBIC,
+                        borderMode=cv2.BORDER_REFLECT)
+        np.testing.assert_allclose(outline._blurred_profiles(img, q, 0.7), ref, atol=1e-6)

@@ -134,3 +134,37 @@ def test_jpeg_texture_is_not_ridges(render12):
     assert len(r_on) < len(r_off) / 5
     assert on["within3"] >= 0.5
     assert on["coverage"] >= 0.7 * off["coverage"]
+
+
+def test_best_scale_blocks_match_whole_image_filters():
+    """The block-wise scale space gives the best-scale SNR and scale of whole-image filters
+    (Gaussian, then central-difference Hessian), also at masked pixels on the border."""
+    import cv2
+
+    from caustic_fit import ridges
+
+    rng = np.random.default_rng(2)
+    img = cv2.GaussianBlur(rng.random((150, 230), dtype=np.float32), (0, 0), 1.0)
+    mask = np.zeros(img.shape, bool)
+    cv2.ellipse(mask.view(np.uint8), ((60, 70), (180, 120), 20), 1, -1)  # leaves the image
+    scales, noise = ridges.SCALES, 0.01
+    k2, k1, k0 = (np.array(k, np.float32) for k in ([1, -2, 1], [-0.5, 0, 0.5], [1]))
+    best = best_snr = which = None
+    for i, s in enumerate(scales):
+        b = cv2.GaussianBlur(img, (0, 0), s, borderType=cv2.BORDER_REFLECT)
+        gxx, gyy, gxy = (cv2.sepFilter2D(b, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_REFLECT)
+                         for kx, ky in ((k2, k0), (k0, k2), (k1, k1)))
+        lam = -(gxx + gyy) / 2 + np.hypot((gxx - gyy) / 2, gxy)
+        snr = lam * np.float32(s ** 3 / (ridges._NOISE_GAIN * noise))
+        strength = snr * np.float32(s ** -1.5)
+        if best is None:
+            best, best_snr, which = strength, snr, np.zeros(img.shape, np.uint8)
+        else:
+            up = strength > best
+            best, best_snr = np.where(up, strength, best), np.where(up, snr, best_snr)
+            which[up] = i
+    got, got_which, _, sample = ridges._best_scale(img, mask, scales, noise, limit=1000)
+    np.testing.assert_allclose(got[mask], best_snr[mask], rtol=1e-4, atol=1e-3)
+    assert np.mean(got_which[mask] == which[mask]) > 0.999
+    sel = got[mask]
+    np.testing.assert_array_equal(sample, sel[::len(sel) // 1000])
