@@ -107,14 +107,22 @@ class Ridges:
 def estimate_noise(image, mask=None):
     """Noise std of an image from the MAD of its second difference (robust to structure).
 
-    For white noise of std n, I[x-1] - 2 I[x] + I[x+1] has std n sqrt(6).
+    For white noise of std n, I[x-1] - 2 I[x] + I[x+1] has std n sqrt(6). Where more
+    than 400 000 pixels count, every k-th of them (row-major order) is used: as good, and
+    much faster on a 12 MP photo.
     """
-    d = image[:, :-2] - 2 * image[:, 1:-1] + image[:, 2:]
-    if mask is not None:
-        d = d[mask[:, 1:-1]]
-    d = d.ravel()
-    if d.size > 400_000:  # a subsample is as good and much faster on a 12 MP photo
-        d = d[:: d.size // 400_000]
+    image = np.asarray(image)
+    inner = None if mask is None else np.asarray(mask, bool)[:, 1:-1]
+    total = image[:, 1:-1].size if inner is None else int(np.count_nonzero(inner))
+    step = total // 400_000 if total > 400_000 else 1
+    parts, seen = [], 0
+    for y0 in range(0, len(image), _STRIP):  # blocks of rows: no full-size temporaries
+        b = image[y0:y0 + _STRIP]
+        d = b[:, :-2] - 2 * b[:, 1:-1] + b[:, 2:]
+        d = d.ravel() if inner is None else d[inner[y0:y0 + _STRIP]]
+        parts.append(d[(-seen) % step::step])
+        seen += d.size
+    d = np.concatenate(parts) if parts else np.zeros(0)
     if d.size == 0:
         return 0.0
     return float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(6))
@@ -129,15 +137,15 @@ def _padded(img, r0, r1, c0, c1):
     return cv2.copyMakeBorder(sub, *pad, cv2.BORDER_REFLECT) if any(pad) else sub
 
 
-def _ridge_strength(P):
-    """-lambda_min of the Hessian (central differences) inside a 1-px padded block P."""
-    c = P[1:-1, 1:-1]
-    gxx = cv2.scaleAdd(c, -2.0, cv2.add(P[1:-1, 2:], P[1:-1, :-2]))
-    gyy = cv2.scaleAdd(c, -2.0, cv2.add(P[2:, 1:-1], P[:-2, 1:-1]))
-    gxy = cv2.add(cv2.subtract(P[2:, 2:], P[2:, :-2]), cv2.subtract(P[:-2, :-2], P[:-2, 2:]))
-    root = cv2.magnitude(cv2.addWeighted(gxx, 0.5, gyy, -0.5, 0.0), gxy * np.float32(0.25))
+def _ridge_strength(P, k):
+    """k * -lambda_min of the Hessian (central differences) inside a 1-px padded block P."""
+    sx = cv2.add(P[1:-1, 2:], P[1:-1, :-2])
+    sy = cv2.add(P[2:, 1:-1], P[:-2, 1:-1])
+    lap = cv2.scaleAdd(P[1:-1, 1:-1], -4.0, cv2.add(sx, sy))  # gxx + gyy
+    gxy4 = cv2.add(cv2.subtract(P[2:, 2:], P[2:, :-2]), cv2.subtract(P[:-2, :-2], P[:-2, 2:]))
+    root4 = cv2.magnitude(cv2.addWeighted(sx, 2.0, sy, -2.0, 0.0), gxy4)  # 2 (gxx - gyy), 4 gxy
     # -lambda_min = -(gxx + gyy)/2 + sqrt(((gxx - gyy)/2)^2 + gxy^2)
-    return cv2.scaleAdd(cv2.add(gxx, gyy), -0.5, root)
+    return cv2.addWeighted(root4, 0.25 * k, lap, -0.5 * k, 0.0)
 
 
 def _best_scale(roi, mask, scales, noise, limit=400_000):
@@ -162,33 +170,35 @@ def _best_scale(roi, mask, scales, noise, limit=400_000):
     blurred = [cv2.GaussianBlur(roi, (0, 0), s, borderType=cv2.BORDER_REFLECT) for s in scales]
     snr = np.zeros((H, W), np.float32)
     which = np.zeros((H, W), np.uint8)
-    rows = np.flatnonzero(mask.any(1))
+    any_ = mask.any(1)
+    rows = np.flatnonzero(any_)
+    first, last = mask.argmax(1), W - mask[:, ::-1].argmax(1)
     total = int(np.count_nonzero(mask))
     step = total // limit if total > limit else 1
-    k_snr = [np.float32(s ** 3 / (_NOISE_GAIN * noise)) for s in scales]  # SNR at scale s
-    k_str = [np.float32(s ** -1.5) for s in scales]  # s^1.5 * (-lambda), in noise units
+    # strength s^1.5 * (-lambda) in noise units picks the scale; the SNR at scale s is
+    # s^1.5 times that strength
+    k_str = [s ** 1.5 / (_NOISE_GAIN * noise) for s in scales]
+    to_snr = np.zeros(256, np.float32)
+    to_snr[:len(scales)] = [s ** 1.5 for s in scales]
     seen, sample = 0, []
-    for y0 in range(rows[0] if len(rows) else H, rows[-1] + 1 if len(rows) else H, _STRIP):
+    for y0 in range(rows[0], rows[-1] + 1, _STRIP) if len(rows) else ():
         y1 = min(y0 + _STRIP, rows[-1] + 1)
-        ms = mask[y0:y1]
-        cols = np.flatnonzero(ms.any(0))
-        if len(cols) == 0:
+        sel = any_[y0:y1]
+        if not sel.any():
             continue
-        x0, x1 = cols[0], cols[-1] + 1
+        x0, x1 = int(first[y0:y1][sel].min()), int(last[y0:y1][sel].max())
         for i, b in enumerate(blurred):
-            s_i = _ridge_strength(_padded(b, y0, y1, x0, x1))
-            s_i *= k_snr[i]
-            st = s_i * k_str[i]
+            st = _ridge_strength(_padded(b, y0, y1, x0, x1), k_str[i])
             if i == 0:
-                best, best_snr, wh = st, s_i, np.zeros(st.shape, np.uint8)
+                best, wh = st, np.zeros(st.shape, np.uint8)
             else:
                 up = st > best
-                np.copyto(best, st, where=up)
-                np.copyto(best_snr, s_i, where=up)
                 wh[up] = i
-        snr[y0:y1, x0:x1] = best_snr
+                np.maximum(best, st, out=best)
+        out = snr[y0:y1, x0:x1]
+        np.multiply(best, to_snr.take(wh), out=out)
         which[y0:y1, x0:x1] = wh
-        vals = best_snr[ms[:, x0:x1]]
+        vals = out[mask[y0:y1, x0:x1]]
         sample.append(vals[(-seen) % step::step])
         seen += len(vals)
     sample = np.concatenate(sample) if sample else np.zeros(0, np.float32)
@@ -197,13 +207,16 @@ def _best_scale(roi, mask, scales, noise, limit=400_000):
 
 def _sparse_hessian(blurred, r, c):
     """Gradient and Hessian of ``blurred`` at integer pixels (r, c) (interior points)."""
-    f = lambda dr, dc: blurred[r + dr, c + dc].astype(np.float64)  # noqa: E731
-    f0 = f(0, 0)
-    gx = (f(0, 1) - f(0, -1)) / 2
-    gy = (f(1, 0) - f(-1, 0)) / 2
-    gxx = f(0, 1) - 2 * f0 + f(0, -1)
-    gyy = f(1, 0) - 2 * f0 + f(-1, 0)
-    gxy = (f(1, 1) - f(1, -1) - f(-1, 1) + f(-1, -1)) / 4
+    W = blurred.shape[1]
+    flat = blurred.ravel()
+    i = r.astype(np.int64) * W + c
+    f = lambda off: flat.take(i + off).astype(np.float64)  # noqa: E731
+    f0, fe, fw, fs, fn = f(0), f(1), f(-1), f(W), f(-W)
+    gx = (fe - fw) / 2
+    gy = (fs - fn) / 2
+    gxx = fe - 2 * f0 + fw
+    gyy = fs - 2 * f0 + fn
+    gxy = (f(W + 1) - f(W - 1) - f(1 - W) + f(-1 - W)) / 4
     return gx, gy, gxx, gxy, gyy
 
 
@@ -213,21 +226,20 @@ def _link(mask):
     branch) ends a polyline. Returns lists of flat pixel ids (r * W + c)."""
     H, W = mask.shape
     contours, _ = cv2.findContours(mask, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
-    seen = np.zeros(H * W, bool)
-    lines = []
-    for cnt in contours:
-        xy = cnt[:, 0, :]
-        ids = xy[:, 1].astype(np.int64) * W + xy[:, 0]
-        _, first = np.unique(ids, return_index=True)
-        first.sort()
-        first = first[~seen[ids[first]]]
-        if len(first) == 0:
-            continue
-        seen[ids[first]] = True
-        breaks = np.flatnonzero(np.diff(first) != 1) + 1
-        for part in np.split(first, breaks):
-            lines.append(ids[part])
-    return lines
+    if not contours:
+        return []
+    # all contours at once: walk order is (contour, position along it)
+    xy = np.concatenate([cnt[:, 0, :] for cnt in contours]).astype(np.int64)
+    ids = xy[:, 1] * W + xy[:, 0]
+    lens = np.array([len(cnt) for cnt in contours])
+    lab = np.repeat(np.arange(len(contours)), lens)
+    pos = np.arange(len(ids)) - np.repeat(np.cumsum(lens) - lens, lens)
+    _, first = np.unique(lab * (H * W) + ids, return_index=True)  # first visit per contour
+    first.sort()
+    _, once = np.unique(ids[first], return_index=True)  # ... and over all contours
+    keep = np.sort(first[once])
+    breaks = np.flatnonzero((np.diff(lab[keep]) != 0) | (np.diff(pos[keep]) != 1)) + 1
+    return [ids[part] for part in np.split(keep, breaks)]
 
 
 def _arc_length(pts):
@@ -473,12 +485,14 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
             best_snr /= np.float32(factor)
             noise *= factor
     border = 2
-    cand = best_snr > low
-    cand &= roi_mask
-    cand[:border], cand[-border:], cand[:, :border], cand[:, -border:] = False, False, False, False
-    r, c = np.nonzero(cand)
-    if len(r) == 0:
+    cand = cv2.compare(best_snr, low, cv2.CMP_GT)
+    cv2.bitwise_and(cand, roi_mask.view(np.uint8), dst=cand)
+    cand[:border], cand[-border:], cand[:, :border], cand[:, -border:] = 0, 0, 0, 0
+    rc = cv2.findNonZero(cand)  # (u, v) in row-major order, as np.nonzero
+    if rc is None or rc.size == 0:
         return empty
+    rc = rc.reshape(-1, 2)
+    r, c = rc[:, 1].astype(np.intp), rc[:, 0].astype(np.intp)
     sc = which[r, c]
     grads = [np.empty(len(r)) for _ in range(5)]
     for i in range(len(scales)):
