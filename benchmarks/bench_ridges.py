@@ -1,45 +1,55 @@
-"""Benchmark: a 12-megapixel photo from file to ridge points (read, outline, ridges).
+"""Benchmark: a photo from file to ridge points (read, outline, ridges), 12 MP and 800 px.
 
-Renders a top-down 4000 x 3000 px scene once into a temporary folder (PNG, 8-bit), then
-times ``caustic-fit ridges``' work in-process: decode + linear luminance, outline search
-and refinement, Hessian ridges and profile fits. Prints each stage and the total; the
-target is <= 1.5 s on the 2-core machine.
+Renders two top-down scenes once into a temporary folder (PNG, 8-bit): 4000 x 3000 px and
+800 x 800 px. Then times ``caustic-fit ridges``' work in-process, twice each: decode +
+linear luminance, outline search and refinement, Hessian ridges and profile fits. Prints
+each stage and the total; the targets on the 2-core machine are <= 1.5 s for 12 MP and
+well under 1 s for 800 x 800 px (the whole estimate-source pipeline must fit in 3 s).
 """
 
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 from caustic_fit import imageio, io, outline, render, ridges
 
+SCENES = {  # name: (width, height, px_per_mm, rays, target)
+    "12 MP": (4000, 3000, 30.0, 40_000_000, "<= 1.5 s"),
+    "800 px": (800, 800, 9.0, 16_000_000, "well under 1 s"),
+}
 
-def main():
-    data = {
+
+def scene(width, height, px_per_mm, rays):
+    return render.parse_scene({
         "cavity": {"kind": "circle", "radius": 40.0},
         "source": {"kind": "point", "x": 12.0, "y": 6.0, "height": 30.0},
         "optics": {"reflectivity": 0.9, "bounces": 2}, "scene": {"wall_height": 70.0},
-        "camera": {"kind": "orthographic", "width": 4000, "height": 3000, "px_per_mm": 30.0},
+        "camera": {"kind": "orthographic", "width": width, "height": height,
+                   "px_per_mm": px_per_mm},
         "sensor": {"psf_sigma_px": 1.5, "bit_depth": 8},
-        "render": {"rays": 40_000_000, "seed": 1}}
-    scene = render.parse_scene(data)
+        "render": {"rays": rays, "seed": 1}})
+
+
+def main():
+    wall = io.wall_from_spec("circle:radius=40")
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "big.png"
-        render.write_image(path, render.render(scene).image, scene)
-        wall = io.wall_from_spec("circle:radius=40")
-        for rep in range(2):
-            t0 = time.perf_counter()
-            lum = imageio.read_photo(path, gamma=2.2)
-            t1 = time.perf_counter()
-            e = outline.find_outline(lum)
-            t2 = time.perf_counter()
-            mask = e.mask(lum.shape, ridges.wall_band_px(e))
-            r = ridges.extract_ridges(lum, mask)
-            t3 = time.perf_counter()
-            print(f"run {rep}: read {t1 - t0:.3f} s, outline {t2 - t1:.3f} s, ridges {t3 - t2:.3f} s, "
-                  f"total {t3 - t0:.3f} s for {lum.shape[1]} x {lum.shape[0]} px "
-                  f"({lum.size / 1e6:.1f} MP), {len(r)} points (target <= 1.5 s)")
+        for name, (width, height, px_per_mm, rays, target) in SCENES.items():
+            sc = scene(width, height, px_per_mm, rays)
+            path = Path(tmp) / f"{width}x{height}.png"
+            render.write_image(path, render.render(sc).image, sc)
+            for rep in range(2):
+                t0 = time.perf_counter()
+                lum = imageio.read_photo(path, gamma=2.2)
+                t1 = time.perf_counter()
+                e = outline.find_outline(lum)
+                t2 = time.perf_counter()
+                mask = e.mask(lum.shape, ridges.wall_band_px(e))
+                r = ridges.extract_ridges(lum, mask)
+                t3 = time.perf_counter()
+                print(f"{name} run {rep}: read {t1 - t0:.3f} s, outline {t2 - t1:.3f} s, "
+                      f"ridges {t3 - t2:.3f} s, total {t3 - t0:.3f} s for {lum.shape[1]} x "
+                      f"{lum.shape[0]} px ({lum.size / 1e6:.1f} MP), {len(r)} points "
+                      f"(target {target})")
 
 
 if __name__ == "__main__":

@@ -66,16 +66,23 @@ def _profile_table():
 
 
 _T, _G = _profile_table()
+_DG = _G[1:] - _G[:-1]
 
 
 def caustic_profile(t):
     """The unit-sigma blurred fold profile g(t) (peak 1 at t = 0.765), for any array t."""
-    # a uniform table: index arithmetic is several times faster than np.interp
-    x = (np.clip(t, _T[0], _T[-1]) - _T[0]) * ((len(_T) - 1) / (_T[-1] - _T[0]))
-    i = np.minimum(x.astype(np.int32), len(_T) - 2)
-    f = x - i
-    g0 = _G.take(i)
-    return g0 + f * (_G.take(i + 1) - g0)
+    # a uniform table: index arithmetic is several times faster than np.interp; in place,
+    # as the fits call it on large arrays
+    x = np.array(t, np.float64)
+    np.clip(x, _T[0], _T[-1], out=x)
+    x -= _T[0]
+    x *= (len(_T) - 1) / (_T[-1] - _T[0])
+    i = x.astype(np.int32)
+    np.minimum(i, len(_T) - 2, out=i)
+    x -= i
+    x *= _DG.take(i)
+    x += _G.take(i)
+    return x[()]
 
 
 @dataclasses.dataclass
@@ -258,7 +265,7 @@ def _parabola_min(values, grid):
     return grid[k] + np.clip(frac, -1, 1) * step
 
 
-def _fit_profiles(image, p, n, width, polylines, correct_bias, symmetric_ratio):
+def _fit_profiles(image, p, n, width, line, correct_bias, symmetric_ratio, min_points=1):
     """Lit side, sigma and caustic position along the normal (module docstring, step 4).
 
     Arguments:
@@ -266,8 +273,10 @@ def _fit_profiles(image, p, n, width, polylines, correct_bias, symmetric_ratio):
         p: (N, 2) Steger points (u, v), px. n: (N, 2) their unit normals.
         width: (N,) half-width of each point's profile window, px (a few distinct values,
             one per Hessian scale).
-        polylines: disjoint index arrays into the points, one per polyline.
+        line: (N,) int, the polyline of each point (0 ... L - 1).
         correct_bias, symmetric_ratio: as in ``extract_ridges``.
+        min_points: points of polylines left with fewer good fits are not refitted (they
+            come back not ok: the polyline is dropped in any case).
 
     Returns:
         (position (N, 2), normal to the lit side (N, 2), sigma (N,), ok (N,) bool).
@@ -331,20 +340,18 @@ def _fit_profiles(image, p, n, width, polylines, correct_bias, symmetric_ratio):
     ok &= rss0 <= symmetric_ratio * rss_g
     # one width per polyline: the median is stable where single fits are noisy
     sig_line = sigma.copy()
-    ids = np.concatenate(polylines)
-    line = np.repeat(np.arange(len(polylines)), [len(ln) for ln in polylines])
-    good = ok[ids]
-    ids_g, line_g = ids[good], line[good]
-    srt = np.lexsort((sigma[ids_g], line_g))
-    vals, lab = sigma[ids_g][srt], line_g[srt]
-    count = np.bincount(lab, minlength=len(polylines))
-    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    L = int(line.max()) + 1 if N else 0
+    ids = np.flatnonzero(ok)
+    srt = np.lexsort((sigma[ids], line[ids]))
+    vals = sigma[ids][srt]
+    count = np.bincount(line[ids], minlength=L)
+    start = np.cumsum(count) - count
     has = count > 0
-    lo = start + (count - 1) // 2
-    hi = start + count // 2
-    med = np.zeros(len(polylines))
+    med = np.zeros(L)
+    lo, hi = start + (count - 1) // 2, start + count // 2
     med[has] = (vals[lo[has]] + vals[hi[has]]) / 2
-    sig_line[ids[has[line]]] = med[line[has[line]]]
+    sig_line[has[line]] = med[line[has[line]]]
+    ok &= count[line] >= min_points
     # refit x0 with sigma fixed, on a fine grid, then a parabola; only where the point is
     # still kept (the others are dropped whatever their fit)
     fine = np.linspace(-1.2, 1.2, 25)
@@ -353,22 +360,26 @@ def _fit_profiles(image, p, n, width, polylines, correct_bias, symmetric_ratio):
     A_p = np.zeros((N, len(fine)))
     # the shapes depend on (window, side, sigma): one set per polyline, side and scale,
     # shared by many points, unless the lines are short (then per-point shapes are cheaper)
-    key = np.stack([width[idx], side[idx], sig_line[idx]], 1)
-    groups, inv = np.unique(key, axis=0, return_inverse=True)
+    widths, wcode = np.unique(width, return_inverse=True)
+    key = (line[idx] * len(widths) + wcode.ravel()[idx]) * 2 + (side[idx] > 0)
+    groups, first, inv = np.unique(key, return_index=True, return_inverse=True)
     if len(groups) <= len(idx) // 8:
         srt = np.argsort(inv.ravel(), kind="stable")
         bounds = np.searchsorted(inv.ravel()[srt], np.arange(len(groups) + 1))
-        for (w, sd, sg), a, b in zip(groups, bounds[:-1], bounds[1:]):
+        for j, a, b in zip(idx[first], bounds[:-1], bounds[1:]):
             sel = idx[srt[a:b]]
+            w, sd, sg = width[j], side[j], sig_line[j]
             h = caustic_profile(sd * (grid[None, :] * w - fine[:, None]) / sg + PEAK_OFFSET)
             rss_p[sel], A_p[sel] = _fit_shapes(yp_all[sel], yy_all[sel], h, bases[w])
     else:
         for w, basis in bases.items():
             sw = idx[width[idx] == w]
+            shift = grid[None, None, :] * w - fine[None, :, None]
             for i in range(0, len(sw), _CHUNK):
                 sel = sw[i:i + _CHUNK]
-                u = (side[sel, None, None] * (grid[None, None, :] * w - fine[None, :, None])
-                     / sig_line[sel, None, None] + PEAK_OFFSET)
+                u = side[sel, None, None] * shift
+                u /= sig_line[sel, None, None]
+                u += PEAK_OFFSET
                 rss_p[sel], A_p[sel] = _fit_shapes(yp_all[sel], yy_all[sel],
                                                    caustic_profile(u), basis)
     rss_p = np.where(A_p > 0, rss_p, np.inf)
@@ -402,7 +413,8 @@ def _fit_shapes(yp, yy, h, basis):
     Returns:
         (rss (N, K), A (N, K)).
     """
-    hp = h - (h @ basis.T) @ basis
+    h2 = h.reshape(-1, h.shape[-1])  # one product for all rows' shapes
+    hp = (h2 - (h2 @ basis.T) @ basis).reshape(h.shape)
     hh = np.einsum("...kt,...kt->...k", hp, hp)
     hy = yp @ hp.T if hp.ndim == 2 else np.matmul(hp, yp[:, :, None])[..., 0]
     A = hy / np.maximum(hh, 1e-30)
@@ -542,40 +554,40 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
     ridge[r, c] = 1
     # (r, c) are in row-major order (np.nonzero, then subsets): their flat ids are sorted
     flat = r.astype(np.int64) * roi.shape[1] + c
-    lines = [np.searchsorted(flat, ids) for ids in _link(ridge)]
-    lines = [ln for ln in lines if len(ln) >= min_points]
-    if not lines:
+    link = _link(ridge)
+    lens = np.array([len(ids) for ids in link], np.int64)
+    long = lens >= min_points
+    if not long.any():
         return empty
-    used = np.concatenate(lines)
-    # renumber to the points kept, in polyline order
-    order = used
-    remap = np.full(len(r), -1, np.int64)
-    remap[order] = np.arange(len(order))
-    polylines = [remap[ln] for ln in lines]
+    # points in polyline order: each polyline is then a run of consecutive indices
+    order = np.searchsorted(flat, np.concatenate([ids for ids, k in zip(link, long) if k]))
+    lens = lens[long]
+    line = np.repeat(np.arange(len(lens)), lens)
     r, c, v, t, sc, snr = r[order], c[order], v[order], t[order], sc[order], snr[order]
     p = np.stack([c + t * v[:, 0], r + t * v[:, 1]], 1).astype(np.float64)
     scale = np.asarray(scales)[sc]
     width = np.clip(1.5 + 2.5 * scale, 3.0, 9.0)
-    pos, normal, sigma, ok = _fit_profiles(roi, p, v, width, polylines, correct_bias,
-                                           symmetric_ratio)
+    pos, normal, sigma, ok = _fit_profiles(roi, p, v, width, line, correct_bias,
+                                           symmetric_ratio, min_points)
     # drop failed fits, then polylines that became too short
-    new = np.full(len(pos), -1, np.int64)
-    new[ok] = np.arange(ok.sum())
-    out_lines = []
-    pos_ok = pos[ok]
-    for ln in polylines:
-        ln = new[ln[ok[ln]]]
-        if len(ln) >= min_points and _arc_length(pos_ok[ln]) >= min_length:
-            out_lines.append(ln)
-    if not out_lines:
+    sel = np.flatnonzero(ok)
+    lab = line[sel]
+    count = np.bincount(lab, minlength=len(lens))
+    same = lab[1:] == lab[:-1]
+    seg = np.hypot(*np.diff(pos[sel], axis=0).T)
+    length = np.bincount(lab[1:][same], weights=seg[same], minlength=len(lens))
+    start = np.cumsum(count) - count
+    near = (count >= min_points) & (np.abs(length - min_length) <= 1e-9 * max(min_length, 1.0))
+    for k in np.flatnonzero(near):  # at the threshold: the sum as _arc_length does it
+        length[k] = _arc_length(pos[sel[start[k]:start[k] + count[k]]])
+    keep = (count >= min_points) & (length >= min_length)
+    if not keep.any():
         return empty
-    used = np.concatenate(out_lines)
-    remap = np.full(ok.sum(), -1, np.int64)
-    remap[used] = np.arange(len(used))
-    sel = np.flatnonzero(ok)[used]
+    sel = sel[keep[lab]]
     pos = pos[sel] + [c0, r0]
-    return Ridges(pos, normal[sel], snr[sel], sigma[sel], scale[sel],
-                  [remap[ln] for ln in out_lines], float(noise))
+    ends = np.cumsum(count[keep])
+    out_lines = [np.arange(a, b) for a, b in zip(ends - count[keep], ends)]
+    return Ridges(pos, normal[sel], snr[sel], sigma[sel], scale[sel], out_lines, float(noise))
 
 
 # ---------------------------------------------------------------------------------------
