@@ -79,10 +79,11 @@ def build_parser():
         render = None
     if render is not None and hasattr(render, "add_command"):
         render.add_command(sub)
-    from caustic_fit import camera, ridges
+    from caustic_fit import camera, pipeline, ridges
 
     for module in (camera, ridges):
         module.add_command(sub)
+    pipeline.add_commands(sub)
     return parser
 
 

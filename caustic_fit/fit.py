@@ -1,16 +1,30 @@
 """Fitting the caustic model to ridge points: residuals, solver, multi-start, uncertainty.
 
-Status: a prototype for issue 5, not used by the command; tests/test_fit.py recovers two
-known sources within 4 reported sigmas. Checked at the model level only
-(ridge points sampled from a circle's own first-bounce caustic, R = 300,
-Gaussian noise 0.3, 600 points): ``benchmarks/bench_fit_uncertainty.py`` prints, over 30
-noise realisations at (from, q) = (-1, 0.5), a spread of 1.5e-4 rad and 2.1e-3 against
-mean reported sigmas of 1.4e-4 and 2.4e-3 (ratios 1.11 and 0.87), 2.2 s per warm fit and
-about 20 s for the first (compilation). What it took: the frame rotation is held at 0
-for circles (there it is the source azimuth again); the frame priors are weighted by the
-measured residual scale; the coverage term has a dead zone of 3 noise widths and is kept
-out of the covariance (counted as data it biased q and made its sigma too small). Not done: renders and real ridge
-points, q >= 0, bounces > 1, fit-cavity, reflectivity, the commands.
+The data are ridge points in the cavity frame (the outline's plane map applied to the
+bias-corrected ridge positions of ``caustic_fit.ridges``: the caustic bias is corrected
+in the extraction, so the model here is the envelope itself).
+
+Residuals (``residuals``): for each ridge point, its signed distance to the nearest drawn
+model caustic of any bounce, the nearest sample refined by one Gauss-Newton step along
+the model curve (so the distance is differentiable in every parameter and not snapped to
+a sample), through a Cauchy transform. A coverage term makes a model caustic where the
+photo shows nothing cost something (each drawn model sample should have a ridge point
+near it; a dead zone of 3 noise widths keeps it from pulling on a good fit, and it is
+kept out of the covariance: counted as data it biased q and made its sigma too small).
+Small corrections of the outline's frame (shift, rotation, log scale) are fitted with
+priors weighted by the measured residual scale; the rotation is held for a circle,
+where it is the source azimuth again.
+
+Solver: the start grid over (from_angle, inverse_distance) is scored in one vmapped
+batch; Levenberg-Marquardt (optimistix, ``throw=False``, the result checked) then runs
+from the best distinct starts, one compiled solve reused for every start and for the
+second pass that reweights the priors. Uncertainty: s^2 (J^T J)^-1 from the Jacobian of
+the point and prior rows at the optimum, s^2 the robust residual variance;
+``benchmarks/bench_fit_uncertainty.py`` checks it against the spread over noise
+realisations.
+
+``fit_cavity`` fits the wall's shape (ellipse axes, or Fourier coefficients) jointly over
+several photos of one wall, each with its own source and frame.
 """
 
 import equinox as eqx
@@ -20,12 +34,24 @@ import numpy as np
 import optimistix as optx
 
 from caustic_fit.caustic import caustics, theta_grid
+from caustic_fit.cavity import Circle, Ellipse, Fourier, Pose
 from caustic_fit.numerics import dot, perp, safe_div, safe_sqrt
 from caustic_fit.source import Source
 
+# Frame flags (shift x, shift y, rotation, log scale): 1 free, 0 held.
+FRAME_FREE = (1.0, 1.0, 1.0, 1.0)
+
 
 class SourceParams(eqx.Module):
-    """The unknowns of a source fit (radians; lengths in the cavity unit)."""
+    """The unknowns of one photo: the source and a frame correction.
+
+    Attributes (radians; lengths in the cavity unit):
+        from_angle: () azimuth the light comes from, seen from the wall's centre.
+        inverse_distance: () R / |S - c| (0 parallel light, 1 on the wall, > 1 inside).
+        shift: (2,) where the model's origin lies in the data's frame.
+        rotation: () rotation of the model in the data's frame.
+        log_scale: () log of the model's scale in the data's frame.
+    """
 
     from_angle: jax.Array
     inverse_distance: jax.Array
@@ -36,25 +62,29 @@ class SourceParams(eqx.Module):
     def source(self, wall):
         return Source.polar(self.from_angle, self.inverse_distance, wall)
 
-    def to_data_frame(self, points, rotation_free=1.0):
+    def frame(self, free):
+        """(shift (2,), rotation, log_scale) with the held ones set to 0."""
+        return self.shift * free[:2], self.rotation * free[2], self.log_scale * free[3]
+
+    def to_data_frame(self, points, free):
         """Model points (..., 2) where the corrected frame puts them among the data.
 
         Distances are measured there, in the data's frame: measured in the model's frame
         a larger scale would shrink every residual and the fit would run away with it.
-        ``rotation_free`` = 0 holds the rotation at 0 (a circle: it is the azimuth again).
         """
-        angle = self.rotation * rotation_free
+        shift, angle, log_scale = self.frame(free)
         c, s = jnp.cos(angle), jnp.sin(angle)
-        q = points * jnp.exp(self.log_scale)
-        return jnp.stack([c * q[..., 0] - s * q[..., 1], s * q[..., 0] + c * q[..., 1]], -1) + self.shift
+        q = points * jnp.exp(log_scale)
+        return jnp.stack([c * q[..., 0] - s * q[..., 1], s * q[..., 0] + c * q[..., 1]], -1) + shift
 
 
 class FitProblem(eqx.Module):
     """Everything but the unknowns: the data and the settings (static where they must be).
 
     Attributes:
-        wall: the wall (not fitted here).
+        wall: the wall (held here; ``fit_cavity`` passes its own).
         points: (P, 2) ridge points, cavity frame.
+        weight: (P,) 1 for a point, 0 for padding (photos of a joint fit are stacked).
         theta1: (M,) first-hit grid of the model curves.
         robust_scale: c of the Cauchy loss, length units.
         coverage_weight: weight of the coverage residuals.
@@ -62,18 +92,19 @@ class FitProblem(eqx.Module):
             (rad), log scale; it keeps the correction small, as the outline is measured.
         noise: the data's residual scale (length), by which the prior rows are weighted
             so that s^2 (J^T J)^-1 gives them their own variance.
-        rotation_free: 1.0, or 0.0 to hold the frame rotation (a circular wall).
+        frame_free: (4,) FRAME_FREE flags (a circle holds the rotation).
         bounces: number of bounces in the model (static).
     """
 
     wall: eqx.Module
     points: jax.Array
+    weight: jax.Array
     theta1: jax.Array
     robust_scale: jax.Array
     coverage_weight: jax.Array
     frame_sigma: jax.Array
     noise: jax.Array
-    rotation_free: jax.Array
+    frame_free: jax.Array
     bounces: int = eqx.field(static=True)
 
 
@@ -82,23 +113,30 @@ def cauchy(r, c):
     return jnp.sign(r) * c * safe_sqrt(jnp.log1p((r / c) ** 2))
 
 
-def _curve(params, problem, theta1):
+def _curve(params, problem, wall, theta1):
     """The model caustics on ``theta1``, their points moved into the data's frame."""
-    model = caustics(problem.wall, params.source(problem.wall), theta1, problem.bounces)
+    model = caustics(wall, params.source(wall), theta1, problem.bounces)
     return eqx.tree_at(lambda c: c.points, model,
-                       params.to_data_frame(model.points, problem.rotation_free))
+                       params.to_data_frame(model.points, problem.frame_free))
 
 
-def residuals(params, problem):
-    """Robust residuals: P point-to-curve distances, N M coverage distances, 4 priors."""
+def distances(params, problem, wall=None):
+    """Signed distances (P,) of the ridge points to the nearest drawn model caustic, and the
+    coverage gaps (N M,): for each drawn model sample, how far its nearest ridge point is
+    beyond the dead zone of 3 noise widths (0 where it is not drawn)."""
+    wall = problem.wall if wall is None else wall
     points = problem.points
-    model = _curve(params, problem, problem.theta1)
+    model = _curve(params, problem, wall, problem.theta1)
     n, m = model.drawn.shape
     samples = jax.lax.stop_gradient(model.points).reshape(-1, 2)
     drawn = model.drawn.reshape(-1)
-    gap2 = jnp.sum((points[:, None, :] - samples[None]) ** 2, axis=-1)
-    gap2 = jnp.where(drawn[None], gap2, jnp.inf)
+    # One (P, S) table of squared distances serves both nearest searches (point to curve
+    # and, for the coverage term, curve to point); written per component, it is fused
+    # with the two argmins rather than stored as a (P, S, 2) array (3-4x faster).
+    gap2 = ((points[:, :1] - samples[None, :, 0]) ** 2 + (points[:, 1:] - samples[None, :, 1]) ** 2
+            + jnp.where(drawn, 0.0, jnp.inf)[None] + jnp.where(problem.weight > 0, 0.0, jnp.inf)[:, None])
     nearest = jnp.argmin(gap2, axis=1)
+    closest = jnp.argmin(gap2, axis=0)
     k, j = nearest // m, nearest % m
     # The tangent from the neighbouring samples of the same bounce (one-sided at the ends
     # of a drawn run); held fixed: it only chooses the foot point and the normal.
@@ -113,7 +151,7 @@ def residuals(params, problem):
     foot = grid[k, j]
     dtheta = safe_div(dot(points - foot, tangent), dot(tangent, tangent))
     theta_star = jax.lax.stop_gradient(problem.theta1[j] + jnp.clip(dtheta, -step, step))
-    exact = _curve(params, problem, theta_star)
+    exact = _curve(params, problem, wall, theta_star)
     rows = jnp.arange(points.shape[0])
     refined = exact.points[k, rows]
     use = exact.drawn[k, rows]
@@ -121,42 +159,76 @@ def residuals(params, problem):
     normal = safe_div(normal, jnp.sqrt(dot(normal, normal))[:, None])
     base = jnp.where(use[:, None], refined, model.points[k, j])
     distance = dot(points - base, normal)
-    has_curve = jnp.any(drawn)
-    distance = jnp.where(has_curve, distance, 10 * problem.robust_scale)
-    # Coverage: each drawn model sample should have a ridge point near it.
-    closest = jnp.argmin(jnp.sum((samples[:, None] - points[None]) ** 2, axis=-1), axis=1)
+    distance = jnp.where(jnp.any(drawn), distance, 10 * problem.robust_scale)
     gap = safe_sqrt(jnp.sum((model.points.reshape(-1, 2) - points[closest]) ** 2, axis=-1))
-    # A dead zone of 3 noise widths: a model curve the data cover costs nothing, so the
-    # term only stops a caustic from running where the photo shows none, without pulling
-    # on (or claiming information about) a good fit.
     coverage = jnp.where(drawn, jnp.maximum(gap - 3 * problem.noise, 0.0), 0.0)
+    return distance * problem.weight, coverage
+
+
+def prior_rows(params, problem):
+    """(4,) prior residuals of the frame correction, in units of the data's noise."""
+    shift, rotation, log_scale = params.frame(problem.frame_free)
+    frame = jnp.concatenate([shift, rotation[None], log_scale[None]])
+    return problem.noise * frame / problem.frame_sigma[jnp.array([0, 0, 1, 2])]
+
+
+def residuals(params, problem, wall=None):
+    """Robust residuals: P point distances, N M coverage gaps, 4 frame priors."""
+    distance, coverage = distances(params, problem, wall)
     c = problem.robust_scale
-    frame = jnp.concatenate([params.shift, (params.rotation * problem.rotation_free)[None],
-                             params.log_scale[None]])
-    prior = problem.noise * frame / problem.frame_sigma[jnp.array([0, 0, 1, 2])]
     return jnp.concatenate([cauchy(distance, c),
-                            jnp.sqrt(problem.coverage_weight) * cauchy(coverage, c), prior])
+                            jnp.sqrt(problem.coverage_weight) * cauchy(coverage, c),
+                            prior_rows(params, problem)])
 
 
-def _solve_one(y0, problem, rtol, atol, max_steps):
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-    sol = optx.least_squares(residuals, solver, y0, problem, max_steps=max_steps, throw=False)
-    r = residuals(sol.value, problem)
-    return sol.value, sol.result == optx.RESULTS.successful, jnp.sum(r**2), sol.stats["num_steps"]
+def data_rows(params, problem, wall=None):
+    """The rows that are data (points and priors; not the coverage penalty)."""
+    distance, _ = distances(params, problem, wall)
+    return jnp.concatenate([cauchy(distance, problem.robust_scale), prior_rows(params, problem)])
 
 
 @eqx.filter_jit
-def solve_starts(starts, problem, rtol=1e-8, atol=1e-10, max_steps=100):
-    """Solve from each start (a batched SourceParams) at once; vmapped LM.
-
-    Returns (params, converged, cost, steps), each batched over the starts.
-    """
-    return jax.vmap(_solve_one, in_axes=(0, None, None, None, None))(
-        starts, problem, rtol, atol, max_steps
-    )
+def _cost(y, problem, fn):
+    return jnp.sum(fn(y, problem) ** 2)
 
 
-def start_grid(azimuths=12, inverse_distances=(0.0, 0.5, 1.3, 3.0)):
+@eqx.filter_jit
+def _noise(params, problem):
+    """The robust residual scale of the points (length units)."""
+    r = cauchy(distances(params, problem)[0], problem.robust_scale)
+    return jnp.sqrt(jnp.sum(r**2) / jnp.sum(problem.weight))
+
+
+@eqx.filter_jit
+def _start_costs(starts, problem):
+    return jax.vmap(lambda y: jnp.sum(residuals(y, problem) ** 2))(starts)
+
+
+@eqx.filter_jit
+def _solve(y0, problem, fn, rtol, atol, max_steps):
+    """One Levenberg-Marquardt solve; compiled once per problem shape and reused."""
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    sol = optx.least_squares(fn, solver, y0, problem, max_steps=max_steps, throw=False)
+    cost = jnp.sum(fn(sol.value, problem) ** 2)
+    return sol.value, sol.result, cost, sol.stats["num_steps"]
+
+
+@eqx.filter_jit
+def _sigma(params, problem, rows, points):
+    """Standard deviations (a pytree like ``params``; 0 where held) from the covariance
+    s^2 (J^T J)^-1 of the data rows, s^2 the robust residual variance over ``points``
+    data points less the free parameters; and the covariance itself, in the order of
+    ``jax.flatten_util.ravel_pytree(params)``."""
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    jac = jax.jacfwd(lambda v: rows(unravel(v), problem))(flat)
+    r = rows(params, problem)
+    free = jnp.sum(jnp.any(jac != 0, axis=0))
+    s2 = jnp.sum(r**2) / jnp.maximum(points - free, 1.0)
+    cov = s2 * jnp.linalg.pinv(jac.T @ jac)
+    return unravel(jnp.sqrt(jnp.clip(jnp.diag(cov), 0.0))), cov
+
+
+def start_grid(azimuths=24, inverse_distances=(0.0, 0.4, 0.8, 1.25, 1.7, 2.4, 3.5, 6.0)):
     """A batched SourceParams over the (from_angle, inverse_distance) grid."""
     a = np.linspace(-np.pi, np.pi, azimuths, endpoint=False)
     aa, qq = np.meshgrid(a, np.asarray(inverse_distances, float), indexing="ij")
@@ -165,25 +237,68 @@ def start_grid(azimuths=12, inverse_distances=(0.0, 0.5, 1.3, 3.0)):
                         jnp.zeros(n), jnp.zeros(n))
 
 
-def covariance(params, problem):
-    """(J^T J)^-1 s^2 at ``params``, s^2 the robust residual variance; and its order.
+def _take(tree, i):
+    return jax.tree_util.tree_map(lambda a: a[i], tree)
 
-    Returns (cov (p, p), names): the parameters in the order of ``names``.
+
+def _distinct(starts, order, keep, angle=np.radians(20), q=0.3):
+    """Indices of the ``keep`` best starts (in ``order``) that differ from each other."""
+    a = np.asarray(starts.from_angle)
+    b = np.asarray(starts.inverse_distance)
+    out = []
+    for i in order:
+        far = all(abs(np.angle(np.exp(1j * (a[i] - a[o])))) > angle or abs(b[i] - b[o]) > q
+                  for o in out)
+        if far:
+            out.append(int(i))
+        if len(out) == keep:
+            break
+    return out
+
+
+def normalized(params):
+    """The same source with inverse_distance >= 0 and from_angle in (-pi, pi]."""
+    flip = float(params.inverse_distance) < 0
+    a = float(params.from_angle) + (np.pi if flip else 0.0)
+    a = float(np.angle(np.exp(1j * a)))
+    return eqx.tree_at(lambda p: (p.from_angle, p.inverse_distance), params,
+                       (jnp.asarray(a), jnp.abs(params.inverse_distance)))
+
+
+def make_problem(points, wall, bounces, samples=720, robust_scale=None, coverage_weight=0.05,
+                 frame_sigma=(0.005, 0.005, 0.005), frame_free=None, noise=None):
+    """A ``FitProblem`` for ridge points (P, 2) in the cavity frame.
+
+    ``robust_scale`` defaults to 1% of the mean radius; ``frame_sigma`` is (shift / mean
+    radius, rotation in rad, log scale); a circle's frame rotation is held.
     """
-    flat, unravel = jax.flatten_util.ravel_pytree(params)
-    p = problem.points.shape[0]
-    # The point rows and the prior rows: the coverage rows are a penalty, not data.
-    rows = lambda v: (lambda r: jnp.concatenate([r[:p], r[-4:]]))(residuals(unravel(v), problem))
-    jac = jax.jacfwd(rows)(flat)
-    r = residuals(params, problem)[:p]
-    dof = jnp.maximum(p - flat.size, 1)
-    s2 = jnp.sum(r**2) / dof
-    return s2 * jnp.linalg.pinv(jac.T @ jac)
+    points = np.asarray(points, float).reshape(-1, 2)
+    weight = np.ones(len(points))
+    # Padded (weight 0) to a size of 256 2^k, so that photos with different numbers of
+    # ridge points share a few compiled solvers instead of compiling one each (~20 s).
+    size = 256
+    while size < len(points):
+        size *= 2
+    if len(points):
+        pad = size - len(points)
+        points = np.concatenate([points, np.repeat(points[:1], pad, 0)])
+        weight = np.concatenate([weight, np.zeros(pad)])
+    radius = float(wall.mean_radius())
+    scale = 0.01 * radius if robust_scale is None else float(robust_scale)
+    sigma = np.asarray(frame_sigma, float) * np.array([radius, 1.0, 1.0])
+    free = np.array(FRAME_FREE if frame_free is None else frame_free, float)
+    if isinstance(wall, Circle):
+        free[2] = 0.0
+    return FitProblem(wall, jnp.asarray(points), jnp.asarray(weight),
+                      jnp.asarray(theta_grid(samples)), jnp.asarray(scale),
+                      jnp.asarray(float(coverage_weight)), jnp.asarray(sigma),
+                      jnp.asarray(scale if noise is None else float(noise)), jnp.asarray(free),
+                      int(bounces))
 
 
 def fit_source(points, wall, bounces=1, samples=720, robust_scale=None, coverage_weight=0.05,
-               frame_sigma=(0.005, 0.005, 0.005), starts=None, keep=3, rtol=1e-8, atol=1e-10,
-               max_steps=300):
+               frame_sigma=(0.005, 0.005, 0.005), starts=None, keep=3, score_scale=0.05,
+               score_coverage=1.0, rtol=1e-6, atol=1e-8, max_steps=200):
     """Estimate the source (and a frame correction) from ridge points.
 
     Arguments:
@@ -195,62 +310,214 @@ def fit_source(points, wall, bounces=1, samples=720, robust_scale=None, coverage
         coverage_weight: weight of the coverage residuals against the point residuals.
         frame_sigma: prior sigma of the frame correction, as fractions: shift / mean
             radius, rotation (rad), log scale. A circle's rotation is held at 0.
-        starts: a batched SourceParams (default ``start_grid()``); the ``keep`` with the
-            lowest starting cost are solved.
-        max_steps: LM step limit per stage (the nearest-point assignment changes in
-            jumps, so the last digits come slowly: 100 steps were seen to be too few).
+        starts: a batched SourceParams (default ``start_grid()``), scored in one batch
+            with the Cauchy scale ``score_scale`` (fraction of the mean radius) and the
+            coverage weight ``score_coverage``; LM runs from the ``keep`` best that differ
+            from each other.
+        rtol, atol, max_steps: LM settings (the nearest-point assignment changes in
+            jumps, so the last digits come slowly).
 
     Returns:
-        dict with "params" (best SourceParams), "sigma" (SourceParams of standard
-        deviations; 0 for a parameter held fixed), "converged", "cost", "start_cost",
-        "alternatives" (other solved starts within 1% of the best cost whose source
-        differs), "steps". A fit that did not converge is reported with converged False,
-        never raised.
+        dict with "params" (best SourceParams, inverse_distance >= 0), "sigma"
+        (SourceParams of standard deviations; 0 where held), "converged", "message",
+        "cost", "start_cost" (both with the final prior weights), "alternatives" (other
+        solved starts within 1% of the best cost whose source differs), "steps",
+        "noise" (the robust residual scale, length units), "covariance" (in the order of
+        ``ravel_pytree(params)``), "problem". A fit that does
+        not converge is reported with converged False and the solver's message, never
+        raised.
     """
-    from caustic_fit.cavity import Circle
-
-    points = jnp.asarray(points, float)
-    radius = float(wall.mean_radius())
-    scale = 0.01 * radius if robust_scale is None else float(robust_scale)
-    sigma = np.asarray(frame_sigma, float) * np.array([radius, 1.0, 1.0])
-    problem = FitProblem(wall, points, jnp.asarray(theta_grid(samples)), jnp.asarray(scale),
-                         jnp.asarray(float(coverage_weight)), jnp.asarray(sigma),
-                         jnp.asarray(scale), jnp.asarray(0.0 if isinstance(wall, Circle) else 1.0),
-                         int(bounces))
+    problem = make_problem(points, wall, bounces, samples, robust_scale, coverage_weight,
+                           frame_sigma)
     starts = start_grid() if starts is None else starts
-    start_cost = np.asarray(_start_costs(starts, problem))
-    chosen = np.argsort(np.where(np.isfinite(start_cost), start_cost, np.inf))[:keep]
-    starts = jax.tree_util.tree_map(lambda a: a[chosen], starts)
-    values, ok, cost, steps = solve_starts(starts, problem, rtol, atol, max_steps)
-    cost = np.where(np.isfinite(np.asarray(cost)), np.asarray(cost), np.inf)
+    # The starts are scored with a wider robust scale and the coverage counted in full (a
+    # symmetric chamfer cost): with the fit's own narrow scale every point of a wrong
+    # start saturates the loss and the ranking says little about the basin.
+    radius = float(wall.mean_radius())
+    scoring = eqx.tree_at(lambda p: (p.robust_scale, p.coverage_weight, p.noise), problem,
+                          (jnp.asarray(score_scale * radius), jnp.asarray(float(score_coverage)),
+                           jnp.asarray(0.003 * radius)))
+    score = np.asarray(_start_costs(starts, scoring))
+    order = np.argsort(np.where(np.isfinite(score), score, np.inf))
+    chosen = _distinct(starts, order, keep)
+    # The starts are solved loosely (their basins are told apart long before the last
+    # digits), then the best is polished; the tolerances are traced, so one compiled
+    # solver serves both.
+    loose = (jnp.asarray(max(rtol, 1e-3)), jnp.asarray(max(atol, 1e-5)))
+    solved = [_solve(_take(starts, i), problem, residuals, *loose, max_steps) for i in chosen]
+    cost = np.array([float(s[2]) if np.isfinite(float(s[2])) else np.inf for s in solved])
     best = int(np.argmin(cost))
-    params = jax.tree_util.tree_map(lambda a: a[best], values)
-    # Second stage: weight the priors by the residual scale the data show, and polish.
-    r = np.asarray(residuals(params, problem))[: points.shape[0]]
-    noise = max(float(np.sqrt(np.mean(r**2))), 1e-12 * radius)
+    params, result, _, steps = solved[best]
+    # Second pass: the priors weighted by the residual scale the data show.
+    noise = max(float(_noise(params, problem)), 1e-9 * float(wall.mean_radius()))
     problem = eqx.tree_at(lambda p: p.noise, problem, jnp.asarray(noise))
-    values2, ok2, cost2, steps2 = solve_starts(
-        jax.tree_util.tree_map(lambda a: a[None], params), problem, rtol, atol, max_steps)
-    params = jax.tree_util.tree_map(lambda a: a[0], values2)
-    cov = covariance(params, problem)
-    sigma_flat = jnp.sqrt(jnp.clip(jnp.diag(cov), 0.0))
-    _, unravel = jax.flatten_util.ravel_pytree(params)
-    close = [i for i in range(cost.size) if i != best and cost[i] <= 1.01 * cost[best]
-             and abs(float(values.inverse_distance[i] - params.inverse_distance)) > 0.02]
-    final = float(cost2[0])
-    first = float(start_cost[chosen[best]])
+    start_cost = float(_cost(_take(starts, chosen[best]), problem, residuals))
+    params, result2, final, steps2 = _solve(params, problem, residuals, jnp.asarray(rtol),
+                                            jnp.asarray(atol), max_steps)
+    sigma, cov = _sigma(params, problem, data_rows, jnp.sum(problem.weight))
+    final = float(final)
+    ok = result == optx.RESULTS.successful and result2 == optx.RESULTS.successful
+    failed = result if result != optx.RESULTS.successful else result2
+    finite = np.isfinite(final) and all(np.all(np.isfinite(np.asarray(v)))
+                                        for v in jax.tree_util.tree_leaves((params, sigma)))
+    converged = bool(ok) and finite and final <= start_cost
+    message = ("" if converged else optx.RESULTS[failed] if not ok
+               else "the fit ended with a non-finite value" if not finite
+               else "the fit ended above its starting cost")
+    close = [normalized(solved[i][0]) for i in range(len(solved)) if i != best
+             and cost[i] <= 1.01 * cost[best]
+             and abs(float(solved[i][0].inverse_distance - params.inverse_distance)) > 0.02]
     return {
-        "params": params,
-        "sigma": unravel(sigma_flat),
-        "converged": bool(ok[best]) and bool(ok2[0]) and np.isfinite(final),
+        "params": normalized(params),
+        "sigma": sigma,
+        "converged": converged,
+        "message": message,
         "cost": final,
-        "start_cost": first,
-        "alternatives": [jax.tree_util.tree_map(lambda a: a[i], values) for i in close],
-        "steps": int(steps[best]) + int(steps2[0]),
+        "start_cost": start_cost,
+        "alternatives": close,
+        "steps": int(steps) + int(steps2),
         "noise": noise,
+        "covariance": np.asarray(cov),
+        "problem": problem,
     }
 
 
+# ---------------------------------------------------------------------------------------
+# The wall's shape, jointly over photos
+# ---------------------------------------------------------------------------------------
+
+
+class CavityParams(eqx.Module):
+    """The unknowns of a joint wall fit: the wall's shape and one SourceParams per photo.
+
+    Attributes:
+        shape: ellipse (a, b, angle in rad); Fourier (r0, c_2..c_K, s_2..s_K); length
+            units.
+        sources: SourceParams batched over the F photos.
+    """
+
+    shape: jax.Array
+    sources: SourceParams
+
+
+class CavityProblem(eqx.Module):
+    """The photos' problems stacked (points padded to one length, weight 0) and the wall
+    family: ``template`` gives the family and the held pose."""
+
+    photos: FitProblem
+    template: eqx.Module
+    barrier: jax.Array  # weight of the convexity barrier rows (Fourier)
+
+
+def wall_of(shape, template):
+    """The wall of ``template``'s family with the fitted ``shape`` and the template's pose."""
+    if isinstance(template, Ellipse):
+        return Ellipse(shape[0], shape[1], pose=Pose(template.pose.center, shape[2]))
+    k = (shape.shape[0] - 1) // 2
+    return Fourier(shape[0], shape[1:1 + k], shape[1 + k:], pose=template.pose)
+
+
+def shape_of(wall):
+    """The ``shape`` vector of a wall (inverse of ``wall_of``)."""
+    if isinstance(wall, Ellipse):
+        return jnp.stack([wall.a, wall.b, wall.pose.rotation])
+    return jnp.concatenate([wall.r0[None], wall.c, wall.s])
+
+
+def _cavity_rows(params, problem, rows):
+    wall = wall_of(params.shape, problem.template)
+    per_photo = jax.vmap(lambda s, p: rows(s, p, wall))(params.sources, problem.photos)
+    out = [per_photo.reshape(-1)]
+    if isinstance(problem.template, Fourier):
+        # Convex by construction in practice: rows that grow without bound as the radius
+        # of curvature falls below 5% of r0 (zero above it), so no step can cross rho = 0.
+        theta = jnp.linspace(-jnp.pi, jnp.pi, 256, endpoint=False)
+        rho = wall.curvature_radius(theta)
+        floor = 0.05 * params.shape[0]
+        out.append(problem.barrier * jnp.maximum(floor - rho, 0.0) / jnp.maximum(rho, 1e-3 * floor))
+    return jnp.concatenate(out)
+
+
+def cavity_residuals(params, problem):
+    return _cavity_rows(params, problem, residuals)
+
+
+def cavity_data_rows(params, problem):
+    wall = wall_of(params.shape, problem.template)
+    return jax.vmap(lambda s, p: data_rows(s, p, wall))(params.sources, problem.photos).reshape(-1)
+
+
+def stack_problems(problems):
+    """One batched FitProblem from several, the points padded with weight 0."""
+    n = max(p.points.shape[0] for p in problems)
+
+    def pad(p):
+        extra = n - p.points.shape[0]
+        pts = jnp.concatenate([p.points, jnp.zeros((extra, 2)) + p.points[:1]])
+        w = jnp.concatenate([p.weight, jnp.zeros(extra)])
+        return eqx.tree_at(lambda q: (q.points, q.weight), p, (pts, w))
+
+    padded = [pad(p) for p in problems]
+    arrays = [eqx.filter(p, eqx.is_array) for p in padded]
+    static = eqx.filter(padded[0], eqx.is_array, inverse=True)
+    return eqx.combine(jax.tree_util.tree_map(lambda *a: jnp.stack(a), *arrays), static)
+
+
+def fit_cavity(photos, template, sources, rtol=1e-7, atol=1e-9, max_steps=300):
+    """Fit the wall's shape jointly over photos of one wall lit from different places.
+
+    Arguments:
+        photos: list of FitProblem, one per photo (``make_problem``; their wall is only
+            the starting guess), each with the noise of its own source fit.
+        template: the starting wall (Ellipse or Fourier). Its centre is held (each
+            photo's frame correction carries it), and a Fourier wall's rotation too (its
+            coefficients carry it).
+        sources: list of SourceParams, the per-photo starts (from ``fit_source``).
+
+    Returns:
+        dict with "wall" (the fitted wall), "shape", "shape_sigma" (same order as
+        ``shape_of``), "sources" (list of SourceParams), "sources_sigma", "converged",
+        "message", "cost", "start_cost", "steps". Not converged is reported, never raised.
+    """
+    if not isinstance(template, (Ellipse, Fourier)):
+        raise ValueError("fit_cavity fits an Ellipse or a Fourier wall")
+    stacked = stack_problems([eqx.tree_at(lambda p: p.wall, p, template) for p in photos])
+    problem = CavityProblem(stacked, template, jnp.asarray(1.0))
+    batched = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *sources)
+    y0 = CavityParams(shape_of(template), batched)
+    start_cost = float(_cost(y0, problem, cavity_residuals))
+    params, result, final, steps = _solve(y0, problem, cavity_residuals, jnp.asarray(rtol),
+                                          jnp.asarray(atol), max_steps)
+    sigma, _ = _sigma(params, problem, cavity_data_rows,
+                      jnp.sum(stacked.weight))
+    final = float(final)
+    ok = result == optx.RESULTS.successful
+    finite = np.isfinite(final) and all(np.all(np.isfinite(np.asarray(v)))
+                                        for v in jax.tree_util.tree_leaves((params, sigma)))
+    wall = wall_of(params.shape, template)
+    convex = float(wall.min_curvature_radius()[1]) > 0
+    converged = bool(ok) and finite and final <= start_cost and convex
+    message = ("" if converged else optx.RESULTS[result] if not ok
+               else "the fit ended with a non-finite value" if not finite
+               else "the fitted wall is not convex" if not convex
+               else "the fit ended above its starting cost")
+    n = len(photos)
+    return {
+        "wall": wall,
+        "shape": np.asarray(params.shape),
+        "shape_sigma": np.asarray(sigma.shape),
+        "sources": [normalized(_take(params.sources, i)) for i in range(n)],
+        "sources_sigma": [_take(sigma.sources, i) for i in range(n)],
+        "converged": converged,
+        "message": message,
+        "cost": final,
+        "start_cost": start_cost,
+        "steps": int(steps),
+    }
+
+
+
 @eqx.filter_jit
-def _start_costs(starts, problem):
-    return jax.vmap(lambda y: jnp.sum(residuals(y, problem) ** 2))(starts)
+def point_distances(params, problem):
+    """Signed distances (P,) of the ridge points to the fitted caustics (length units)."""
+    return distances(params, problem)[0]

@@ -1,0 +1,125 @@
+"""Round trips: render a scene with known parameters, run estimate-source on the render,
+compare the estimates with the truth in units of the reported sigma.
+
+The render goes through a PNG file and ``imageio.read_photo`` like a user's photo; the
+pipeline is given what a user would know (the cavity spec, the number of bounces and the
+camera's transfer curve), never the source or the reflectivity.
+"""
+
+import math
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from caustic_fit import io
+
+
+def scene_file(name):
+    """A scene TOML path, or a name in model/scenes (``demo``, ``roundtrip/interior-01``)."""
+    from caustic_fit.render import scene_path
+
+    return scene_path(str(name))
+
+
+def truth_of(scene):
+    """The true values a round trip compares with."""
+    wall, src = scene.wall, scene.source
+    q = 0.0 if scene.is_parallel else float(src.inverse_distance(wall))
+    xy = None if scene.is_parallel else [float(v) for v in np.asarray(src.position)]
+    return {"from_deg": math.degrees(float(src.from_angle(wall))), "inverse_distance": q,
+            "xy": xy, "reflectivity": scene.reflectivity}
+
+
+def one(path, settings, seed=None, rays=None, photo=None, keep=False):
+    """Render ``path``'s scene, estimate its source, compare.
+
+    Arguments:
+        path: the scene TOML. settings: ``pipeline.load_settings("roundtrip")``.
+        seed, rays: override the scene's render settings. photo: where to write the
+            render (default: a temporary file, removed). keep: return the PhotoFit too.
+
+    Returns:
+        the row (a dict; see ``table``), and the ``PhotoFit`` when ``keep``.
+    """
+    from caustic_fit import imageio, pipeline, render
+
+    scene = render.load_scene(path)
+    started = time.perf_counter()
+    shot = render.render(scene, rays=rays, seed=seed)
+    rendered = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        file = Path(photo) if photo is not None else Path(tmp) / "render.png"
+        render.write_image(file, shot.image, scene)
+        lum = imageio.read_photo(file, gamma=scene.sensor["gamma"])
+    row = {"scene": Path(path).stem, "seed": shot.seed, "truth": truth_of(scene),
+           "render_s": rendered - started}
+    try:
+        pf = pipeline.estimate_photo(lum, scene.wall, settings, scene.bounces, photo=path)
+    except (io.RunError, io.InputError) as err:
+        row.update(converged=False, error=str(err))
+        return (row, None) if keep else row
+    row["fit_s"] = time.perf_counter() - rendered
+    doc = pf.doc
+    row.update(converged=doc["fit"]["converged"], message=doc["fit"]["message"],
+               source=doc["source"], reflectivity=doc["reflectivity"],
+               rms_px=doc["fit"]["rms_px"], px_per_mm=pipeline.px_per_unit(pf.plane_map))
+    t, s = row["truth"], doc["source"]
+    if t["xy"] is not None and s["x"] is not None:
+        row["position_error_px"] = math.hypot(s["x"] - t["xy"][0], s["y"] - t["xy"][1]) * row["px_per_mm"]
+    return (row, pf) if keep else row
+
+
+def run(scenes, settings, repeats=1, rays=None):
+    """Round trips of every scene, ``repeats`` times with seeds seed, seed + 1, ...
+
+    Returns:
+        list of rows (``one``), a failed render or fit recorded in its row.
+    """
+    from caustic_fit import render
+    from caustic_fit.pipeline import _progress
+
+    paths = [scene_file(s) for s in scenes]
+    base = [render.load_scene(p).seed for p in paths]  # validates every scene first
+    rows = []
+    with _progress(len(paths) * repeats, "roundtrip") as bar:
+        task = bar.add_task("", total=len(paths) * repeats)
+        for path, seed in zip(paths, base):
+            for k in range(repeats):
+                bar.update(task, description=f"{Path(path).stem} #{k + 1}")
+                rows.append(one(path, settings, seed=seed + k, rays=rays))
+                bar.advance(task)
+    return rows
+
+
+def _angle_error(a, b):
+    return (a - b + 180.0) % 360.0 - 180.0
+
+
+def table(rows):
+    """The rows as a text table: true, estimated +- sigma and (estimated - true) / sigma."""
+    head = (f"{'scene':<22} {'seed':>4}  {'from_deg true':>13} {'estimate':>20} {'z':>6}  "
+            f"{'q true':>7} {'estimate':>17} {'z':>6}  {'pos px':>7}  {'r true':>6} "
+            f"{'estimate':>14}  {'rms px':>6}  status")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        t = r["truth"]
+        if "source" not in r:
+            lines.append(f"{r['scene']:<22} {r['seed']:>4}  {r.get('error', 'failed')}")
+            continue
+        s, sg = r["source"], r["source"]["sigma"]
+        zf = _angle_error(s["from_deg"], t["from_deg"]) / max(sg["from_deg"], 1e-300)
+        zq = (s["inverse_distance"] - t["inverse_distance"]) / max(sg["inverse_distance"], 1e-300)
+        refl = r["reflectivity"]
+        rtxt = (f"{refl['value']:.3f} +- {refl['sigma']:.3f}" if refl and refl["value"] is not None
+                else "-")
+        pos = f"{r['position_error_px']:7.3f}" if "position_error_px" in r else f"{'-':>7}"
+        lines.append(
+            f"{r['scene']:<22} {r['seed']:>4}  {t['from_deg']:13.4f} "
+            f"{s['from_deg']:10.4f} +- {sg['from_deg']:6.4f} {zf:6.2f}  "
+            f"{t['inverse_distance']:7.4f} {s['inverse_distance']:7.4f} +- "
+            f"{sg['inverse_distance']:6.4f} {zq:6.2f}  {pos}  {t['reflectivity']:6.3f} "
+            f"{rtxt:>14}  {r['rms_px'] or float('nan'):6.3f}  "
+            f"{'ok' if r['converged'] else r.get('message', 'failed')}")
+    return "\n".join(lines)

@@ -1,0 +1,119 @@
+"""estimate-source end to end on a render with known truth; the pipeline files; bad input.
+
+The reference is the renderer's scene (its source position), never the fit itself.
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from caustic_fit import pipeline, render
+from caustic_fit.cli import main
+from caustic_fit.io import InputError
+
+# The interior-lamp benchmark scene (R = 260 px, 600 x 600 px, three bounces), with
+# fewer rays: enough for a ridge scatter of a few tenths of a px.
+SCENE = {
+    "cavity": {"kind": "circle", "radius": 40.0},
+    "source": {"kind": "point", "x": 12.0, "y": 6.0, "height": 35.0},
+    "optics": {"reflectivity": 0.85, "bounces": 3}, "scene": {"wall_height": 70.0},
+    "camera": {"kind": "orthographic", "width": 600, "height": 600, "px_per_mm": 6.5},
+    "render": {"rays": 12_000_000, "seed": 1}}
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def photo(tmp_path_factory):
+    scene = render.parse_scene(SCENE)
+    path = tmp_path_factory.mktemp("photo") / "interior.png"
+    render.write_image(path, render.render(scene).image, scene)
+    return path
+
+
+def test_estimate_source_finds_the_rendered_lamp(capsys, photo, tmp_path):
+    out = tmp_path / "fit.json"
+    overlay = tmp_path / "fit.png"
+    code, text, err = run(capsys, "estimate-source", photo, "--cavity", "circle:radius=40",
+                          "--bounces", 3, "--gamma", 2.2, "--json", out, "--overlay", overlay)
+    assert code == 0, err
+    doc = json.loads(out.read_text())  # allow_nan=False on writing: no NaN in it
+    s, f = doc["source"], doc["fit"]
+    assert s["kind"] == "point" and s["inside"] and f["converged"] and f["bounces"] == 3
+    # The acceptance bound for interior lamps (1.5 px, 6.5 px per mm).
+    error_px = math.hypot(s["x"] - 12.0, s["y"] - 6.0) * 6.5
+    assert error_px <= 1.5, (error_px, s)
+    assert s["inverse_distance"] == pytest.approx(40 / math.hypot(12, 6), abs=0.01)
+    # The source's pixel: the camera puts the cavity's origin at the image centre.
+    assert doc["source_px"] == pytest.approx([299.5 + 12 * 6.5, 299.5 - 6 * 6.5], abs=1.5)
+    assert 0 < s["sigma"]["x"] < 0.5 and 0 < s["sigma"]["from_deg"] < 1
+    assert f["rms_px"] < 1.0 and f["inliers"] > 0.8 * f["points"]
+    assert f["cost"] <= f["start_cost"]
+    assert overlay.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "source (" in text
+
+
+def test_a_fit_that_runs_out_of_steps_is_reported_not_converged(capsys, photo, tmp_path):
+    settings = tmp_path / "p.toml"
+    settings.write_text("[solver]\nmax_steps = 2\n")
+    out = tmp_path / "fit.json"
+    code, _, err = run(capsys, "estimate-source", photo, "--cavity", "circle:radius=40",
+                       "--bounces", 3, "--gamma", 2.2, "--pipeline", settings, "--json", out)
+    assert code == 1
+    assert "did not converge" in err and "maximum number of steps" in err
+    doc = json.loads(out.read_text())
+    assert doc["fit"]["converged"] is False and "maximum number of steps" in doc["fit"]["message"]
+
+
+def test_one_bad_photo_does_not_lose_the_batch(capsys, photo, tmp_path):
+    bad = tmp_path / "notes.png"
+    bad.write_text("not an image")
+    out = tmp_path / "fits.json"
+    code, _, err = run(capsys, "estimate-source", bad, photo, "--cavity", "circle:radius=40",
+                       "--bounces", 3, "--gamma", 2.2, "--json", out)
+    assert code == 2
+    assert err.count("\n") == 1 and "notes.png" in err and "Traceback" not in err
+    docs = json.loads(out.read_text())["photos"]
+    assert docs[0]["exit_code"] == 2 and "error" in docs[0]
+    assert docs[1]["fit"]["converged"]
+
+
+def test_a_photo_with_no_caustic_exits_1(capsys, tmp_path):
+    scene = render.parse_scene({**SCENE, "optics": {"reflectivity": 0.85, "bounces": 0},
+                                "render": {"rays": 2_000_000, "seed": 2}})
+    path = tmp_path / "plain.png"
+    render.write_image(path, render.render(scene).image, scene)
+    code, _, err = run(capsys, "estimate-source", path, "--cavity", "circle:radius=40")
+    assert code == 1 and "no caustic ridges found" in err and err.count("\n") == 1
+
+
+def test_a_cavity_that_does_not_match_the_photo_is_reported(capsys, photo):
+    code, _, err = run(capsys, "estimate-source", photo, "--cavity", "ellipse:a=40,b=20")
+    assert code == 2 and "does not fit the outline" in err
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[solvr]\nrtol = 1e-3\n", r"unknown table \[solvr\]"),
+    ("[solver]\nrtoll = 1e-3\n", r"unknown key solver\.rtoll"),
+    ("[solver]\nmax_steps = 'many'\n", r"solver\.max_steps must be int"),
+    ("[solver\n", r"not valid TOML"),
+])
+def test_pipeline_files_are_checked(tmp_path, text, message):
+    path = tmp_path / "p.toml"
+    path.write_text(text)
+    with pytest.raises(InputError, match=message):
+        pipeline.load_settings("estimate-source", path)
+
+
+@pytest.mark.parametrize("name", pipeline.PIPELINES)
+def test_every_pipeline_file_has_every_setting(name):
+    settings = pipeline.load_settings(name)
+    assert set(settings) >= {"extraction", "model", "starts", "solver", "robust", "frame",
+                             "reflectivity"}
+    assert np.all(np.diff(settings["starts"]["inverse_distances"]) > 0)
