@@ -97,7 +97,7 @@ class ImageEllipse:
         if a > 0 and b > 0:
             cv2.ellipse(out, ((self.center[0], self.center[1]), (2 * a, 2 * b), self.angle_deg),
                         1, -1)
-        return out.astype(bool)
+        return out.view(bool)  # 0/1 bytes: no copy of a 12 MP mask
 
 
 def parse_outline(text):
