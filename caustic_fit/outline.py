@@ -4,12 +4,19 @@ The caustic plane (the cup floor or the liquid surface) meets the wall along a c
 curve; its image is (close to) an ellipse. ``find_outline`` finds it robustly:
 
 1. Canny edges of the (square-root compressed, lightly blurred) luminance on a copy
-   reduced to at most ``WORK_PX`` px, with their gradient directions.
-2. Sequential RANSAC of ellipses: exact conics through 5 random edge points, scored by
-   angular coverage (the share of 72 sectors of the ellipse that hold an inlier edge: an
-   outline is long, a glint or a shadow arc is short); inliers are edge points within
-   ``tol`` px (Sampson distance) whose gradient is within 30 degrees of the ellipse's
-   normal. The best ellipse is refitted to its inliers, removed, and the search repeated.
+   reduced to at most ``WORK_PX`` px, with their gradient directions and the connected
+   edge chains they belong to. Canny's high threshold is the larger of the gradient's
+   92nd percentile and 6 times its median (the noise's scale where most of the image is
+   flat: on a noisy 8-bit render the percentile alone leaves 20-35k edges, mostly noise).
+2. Sequential RANSAC of ellipses: exact conics through 5 edge points, scored by angular
+   coverage (the share of 72 sectors of the ellipse that hold an inlier edge: an outline
+   is long, a glint or a shadow arc is short); inliers are edge points within ``tol`` px
+   (Sampson distance) whose gradient is within 30 degrees of the ellipse's normal. Two
+   thirds of the 5-point samples come from one or two connected edge chains (an outline
+   is a few long chains; 5 points from all edges rarely all land on it, caustic curves
+   and shadows being edges too), the rest from all edges, and each long chain adds its
+   least-squares ellipse. The best ellipse is refitted to its inliers, removed, and the
+   search repeated.
 3. Choice among the candidates, without mistaking the rim for the plane: the rim is the
    largest well-covered ellipse; the plane's outline is the smallest candidate of the same
    shape (axis ratio within 0.08) whose centre is displaced from the rim's only along the
@@ -133,18 +140,28 @@ def _conic_params(C):
     return ImageEllipse.make((u0, v0), (ax[k], ax[1 - k]), ang)
 
 
-def _edges(lum):
-    """Canny edges of a luminance image: (k, 2) pixel coords and (k, 2) unit gradients."""
+def _edges(lum, sigma=1.5, noise_k=6.0):
+    """Canny edges of a luminance image: (k, 2) pixel coords, (k, 2) unit gradients and
+    (k,) labels of the connected edge chains (8-connected) they belong to.
+
+    Canny's high threshold is the larger of the 92nd percentile of the gradient magnitude
+    and ``noise_k`` times its median: where most of the image is flat (a render, a dark
+    background) the median is the noise's (Rayleigh median 1.18 sigma per component), and
+    the percentile alone would let thousands of noise edges through.
+    """
     g = np.sqrt(np.clip(lum / max(float(np.percentile(lum, 99.5)), 1e-12), 0, 1))
-    g = cv2.GaussianBlur((g * 255).astype(np.float32), (0, 0), 1.5)
+    g = cv2.GaussianBlur((g * 255).astype(np.float32), (0, 0), sigma)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
     mag = cv2.magnitude(gx, gy)
-    hi = max(float(np.percentile(mag, 92)), 1e-3)
+    p92, med = np.percentile(mag, [92, 50])
+    hi = max(float(p92), noise_k * float(med), 1e-3)
     edges = cv2.Canny(gx.astype(np.int16), gy.astype(np.int16), 0.4 * hi, hi, L2gradient=True)
+    _, labels = cv2.connectedComponents(edges, connectivity=8)
     r, c = np.nonzero(edges)
     m = mag[r, c][:, None]
-    return np.stack([c, r], 1).astype(np.float64), np.stack([gx[r, c], gy[r, c]], 1) / m
+    return (np.stack([c, r], 1).astype(np.float64), np.stack([gx[r, c], gy[r, c]], 1) / m,
+            labels[r, c])
 
 
 def _support(ell, pts, grad, tol):
@@ -226,6 +243,43 @@ def _batch_score(params, pts, grad, tol):
 _DENSITY = [1.0]  # subsampled edge points per edge pixel (set per call)
 
 
+def _chain_samples(lab, rng, n, min_size=30):
+    """Indices (n, 5) of 5 edge points each from one connected edge chain (drawn with
+    probability proportional to its size) or, for a third of them, 3 + 2 from two chains:
+    an outline is one or a few long chains, which 5 points drawn from all edges would
+    rarely all land on. None when no chain has ``min_size`` points."""
+    order = np.argsort(lab, kind="stable")
+    keys, start, size = np.unique(lab[order], return_index=True, return_counts=True)
+    long = size >= min_size
+    if not long.any():
+        return None
+    start, size = start[long], size[long]
+    p = size / size.sum()
+    c1 = rng.choice(len(size), n, p=p)
+    c2 = np.where(np.arange(n) < n // 3, rng.choice(len(size), n, p=p), c1)
+    comp = np.concatenate([np.repeat(c1[:, None], 3, 1), np.repeat(c2[:, None], 2, 1)], 1)
+    k = start[comp] + (rng.random((n, 5)) * size[comp]).astype(np.int64)
+    return order[k]
+
+
+def _chain_fits(pts, lab, min_size=60):
+    """Parameters (u0, v0, a, b, t) of least-squares ellipses of each long edge chain."""
+    order = np.argsort(lab, kind="stable")
+    _, start, size = np.unique(lab[order], return_index=True, return_counts=True)
+    out = []
+    for s, m in zip(start, size):
+        if m < min_size:
+            continue
+        (cu, cv), (w, h), ang = cv2.fitEllipse(pts[order[s:s + m]].astype(np.float32))
+        if not (np.isfinite(w) and np.isfinite(h)) or min(w, h) <= 0:
+            continue
+        e = ImageEllipse.from_cv(((cu, cv), (w, h), ang))
+        out.append((e.center[0], e.center[1], e.axes[0], e.axes[1], math.radians(e.angle_deg)))
+    if not out:
+        return None
+    return [np.array(z, float) for z in zip(*out)]
+
+
 def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_coverage=0.25):
     """Sequential RANSAC ellipses of a (reduced) image's edges (module docstring, step 2).
 
@@ -233,7 +287,7 @@ def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_cove
         list of (ImageEllipse, coverage), best first per round.
     """
     rng = np.random.default_rng(0) if rng is None else rng
-    pts, grad = _edges(lum)
+    pts, grad, lab = _edges(lum)
     H, W = lum.shape
     out = []
     for _ in range(rounds):
@@ -243,7 +297,15 @@ def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_cove
         sub = rng.choice(len(pts), min(len(pts), 2000), replace=False)
         sp, sg = pts[sub], grad[sub]
         _DENSITY[0] = len(sub) / len(pts)
-        params = _batch_ellipses(pts[rng.integers(0, len(pts), (iterations, 5))])
+        n_chain = (2 * iterations) // 3
+        idx = _chain_samples(lab, rng, n_chain)
+        n_free = iterations - (0 if idx is None else n_chain)
+        free = rng.integers(0, len(pts), (n_free, 5))
+        idx = free if idx is None else np.concatenate([idx, free])
+        params = _batch_ellipses(pts[idx])
+        fits = _chain_fits(pts, lab)
+        if fits is not None:
+            params = [np.concatenate([z, f]) for z, f in zip(params, fits)]
         u0, v0, a, b, t = params
         with np.errstate(invalid="ignore"):
             ok = ((b > 0.05 * min(H, W)) & (a < 0.9 * max(H, W)) & (b / a > 0.2)
@@ -261,14 +323,17 @@ def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_cove
             inl, _ = _support(best, pts, grad, tl)
             if inl.sum() < 6:
                 break
-            best = ImageEllipse.from_cv(cv2.fitEllipse(pts[inl].astype(np.float32)))
+            fit = ImageEllipse.from_cv(cv2.fitEllipse(pts[inl].astype(np.float32)))
+            if not (np.all(np.isfinite(fit.axes)) and fit.axes[1] > 1.0):
+                break  # collinear inliers: keep the last ellipse
+            best = fit
         _, cov = _support(best, pts, grad, tol)
         if cov < min_coverage:
             break
         out.append((best, cov))
         x, y = best.local(pts)
         near = np.abs(np.hypot(x / best.axes[0], y / best.axes[1]) - 1) * best.axes[1] < 2 * tol
-        pts, grad = pts[~near], grad[~near]
+        pts, grad, lab = pts[~near], grad[~near], lab[~near]
     return out
 
 

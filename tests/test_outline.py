@@ -26,6 +26,31 @@ def test_top_down_outline_matches_truth(sun_render):
     assert np.all(np.abs(np.array(e.axes) / np.array(t["semi_axes_px"]) - 1) <= 0.002)
 
 
+ROUNDTRIP = ["demo", "outside-lamp", "roundtrip/interior-04", "roundtrip/outside-01",
+             "roundtrip/sun-01"]
+
+
+@pytest.mark.parametrize("name", ROUNDTRIP)
+def test_outline_on_roundtrip_renders(name):
+    """8-bit renders with shot and read noise (interior lamp, the rim's shadow across the
+    floor, an elliptical cavity at an angle, an outside lamp, the sun): centre within 0.5 px
+    and axes within 0.3% of the sidecar's plane outline. Canny at the gradient's 92nd
+    percentile alone left 20-35k mostly noise edges and the outline was missed (errors of
+    10-130 px); measured now at 8e6 rays: <= 0.34 px, <= 0.11%."""
+    scene = render.load_scene(render.scene_path(name))
+    res = render.render(scene, rays=6_000_000)
+    lum = to_luminance(res.image, gamma=2.2)
+    t = truth.sidecar(scene, res)["outline"]["plane"]["ellipse"]
+    e = outline.find_outline(lum)
+    a, b = t["semi_axes_px"]
+    print(name, e, t)
+    assert np.hypot(*(np.array(e.center) - t["center_px"])) <= 0.5
+    assert np.all(np.abs(np.array(e.axes) / [max(a, b), min(a, b)] - 1) <= 0.003)
+    if max(a, b) > 1.01 * min(a, b):  # the major axis' direction (the sidecar's angle is a's)
+        d = (e.angle_deg - t["angle_deg"] - (0 if a >= b else 90)) % 180
+        assert min(d, 180 - d) <= 0.5
+
+
 @pytest.mark.parametrize("text,message", [("1,2,3", "five numbers"), ("1,2,-3,4,0", "must be > 0"),
                                           ("a,b,c,d,e", "five numbers")])
 def test_parse_outline_errors(text, message):
