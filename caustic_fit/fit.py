@@ -463,7 +463,8 @@ def stack_problems(problems):
     return eqx.combine(jax.tree_util.tree_map(lambda *a: jnp.stack(a), *arrays), static)
 
 
-def fit_cavity(photos, template, sources, rtol=1e-7, atol=1e-9, max_steps=300):
+def fit_cavity(photos, template, sources, rtol=1e-6, atol=1e-8, max_steps=200,
+               widen=(5.0, 1.0)):
     """Fit the wall's shape jointly over photos of one wall lit from different places.
 
     Arguments:
@@ -473,6 +474,8 @@ def fit_cavity(photos, template, sources, rtol=1e-7, atol=1e-9, max_steps=300):
             photo's frame correction carries it), and a Fourier wall's rotation too (its
             coefficients carry it).
         sources: list of SourceParams, the per-photo starts (from ``fit_source``).
+        widen: the stages' Cauchy scales, as multiples of each photo's own: a wide first
+            stage smooths the nearest-point landscape while the wall is still far off.
 
     Returns:
         dict with "wall" (the fitted wall), "shape", "shape_sigma" (same order as
@@ -482,12 +485,17 @@ def fit_cavity(photos, template, sources, rtol=1e-7, atol=1e-9, max_steps=300):
     if not isinstance(template, (Ellipse, Fourier)):
         raise ValueError("fit_cavity fits an Ellipse or a Fourier wall")
     stacked = stack_problems([eqx.tree_at(lambda p: p.wall, p, template) for p in photos])
-    problem = CavityProblem(stacked, template, jnp.asarray(1.0))
     batched = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *sources)
-    y0 = CavityParams(shape_of(template), batched)
-    start_cost = float(_cost(y0, problem, cavity_residuals))
-    params, result, final, steps = _solve(y0, problem, cavity_residuals, jnp.asarray(rtol),
+    params = y0 = CavityParams(shape_of(template), batched)
+    steps = 0
+    for factor in widen:
+        problem = CavityProblem(eqx.tree_at(lambda p: p.robust_scale, stacked,
+                                            stacked.robust_scale * factor),
+                                template, jnp.asarray(1.0))
+        params, result, final, n = _solve(params, problem, cavity_residuals, jnp.asarray(rtol),
                                           jnp.asarray(atol), max_steps)
+        steps += int(n)
+    start_cost = float(_cost(y0, problem, cavity_residuals))
     sigma, _ = _sigma(params, problem, cavity_data_rows,
                       jnp.sum(stacked.weight))
     final = float(final)
@@ -512,7 +520,7 @@ def fit_cavity(photos, template, sources, rtol=1e-7, atol=1e-9, max_steps=300):
         "message": message,
         "cost": final,
         "start_cost": start_cost,
-        "steps": int(steps),
+        "steps": steps,
     }
 
 

@@ -493,31 +493,35 @@ def run_estimate_source(args):
     return code
 
 
-def parse_family(text, wall):
-    """The starting wall of a family spec ("ellipse" or "fourier:order=K") from ``wall``."""
-    from caustic_fit.cavity import Circle, Ellipse, Fourier, Pose
-
+def parse_family(text):
+    """("ellipse", None) or ("fourier", K) from a --family spec."""
     kind, spec = io.parse_spec(text) if ":" in text else (text.strip(), {})
-    R = float(wall.mean_radius())
-    center = wall.pose.center
     if kind == "ellipse" and not spec:
-        if isinstance(wall, Ellipse):
-            return wall
-        # a hair off round, so that the axes' direction is defined from the first step
-        return Ellipse(R * 1.001, R / 1.001, pose=Pose(center, 0.0))
+        return "ellipse", None
     if kind == "fourier" and set(spec) == {"order"}:
         order = spec["order"]
         if order != int(order) or not 2 <= order <= 32:
             raise InputError(f"--family: order must be an integer in 2..32, got {order:g}")
-        k = int(order) - 1
-        c, s = np.zeros(k), np.zeros(k)
-        if isinstance(wall, Fourier):
-            n = min(k, wall.c.shape[0])
-            c[:n], s[:n] = np.asarray(wall.c)[:n], np.asarray(wall.s)[:n]
-        elif not isinstance(wall, Circle):
-            raise InputError("--family fourier starts from a circle or a Fourier --cavity")
-        return Fourier(R, c, s, pose=Pose(center, float(wall.pose.rotation)))
+        return "fourier", int(order)
     raise InputError(f"--family: expected 'ellipse' or 'fourier:order=K', got {text!r}")
+
+
+def outline_wall(ellipse, pmap, family, order=None):
+    """The wall the outline alone gives, in the cavity frame of the similarity ``pmap``:
+    the outline's ellipse, or for a Fourier family its order-2 terms (the first-order
+    expansion of an ellipse's support function: c2 + i s2 = (a - b)/2 e^(2 i psi))."""
+    from caustic_fit.cavity import Ellipse, Fourier, Pose
+
+    s = px_per_unit(pmap)
+    a, b = (v / s for v in ellipse.axes)
+    psi = -math.radians(ellipse.angle_deg)  # v down in the picture, y up in the cavity
+    centre = pmap.to_plane(np.asarray(ellipse.center)[None])[0]
+    if family == "ellipse":
+        return Ellipse(a, b, pose=Pose(centre, psi))
+    c, sn = np.zeros(order - 1), np.zeros(order - 1)
+    c[0], sn[0] = (a - b) / 2 * math.cos(2 * psi), (a - b) / 2 * math.sin(2 * psi)
+    r0 = float(Ellipse(a, b).mean_radius())
+    return Fourier(r0, c, sn, pose=Pose(centre, 0.0))
 
 
 def support_px(wall, pmap, samples=360):
@@ -532,12 +536,12 @@ def run_fit_cavity(args):
     """``caustic-fit fit-cavity``; returns the exit code."""
     settings = load_settings("fit-cavity", args.pipeline)
     wall, outline, camera = _common(args)
-    template = parse_family(args.family, wall)
+    family, order = parse_family(args.family)
     fits = {}
 
     def work(photo):
-        pf = estimate_photo(_read(photo, args, camera), wall, settings, args.bounces, outline,
-                            photo, similarity=True, reflectivity=False)
+        pf = estimate_cavity_photo(_read(photo, args, camera), wall, settings, family, order,
+                                   args.bounces, outline, photo)
         fits[photo] = pf
         return pf.doc
 
@@ -545,7 +549,7 @@ def run_fit_cavity(args):
     good = [fits[p] for p in args.photos if p in fits and fits[p].doc["fit"]["converged"]]
     if not good:
         raise RunError("no photo gave a converged source fit: nothing to fit the wall to")
-    res = fit_cavity_photos(good, template, settings)
+    res = fit_cavity_photos(good, settings)
     doc = cavity_doc(res, good, docs)
     _write(args, doc)
     if args.json != "-":
@@ -558,21 +562,34 @@ def run_fit_cavity(args):
     return code
 
 
-def fit_cavity_photos(fits, template, settings):
-    """The joint wall fit over ``PhotoFit``s (each with its converged source fit)."""
-    problems = [f.fit["problem"] for f in fits]
-    # Each photo's problem with the frame scale held: the scale comes from the spec (the
-    # caustic is scale-free, so the wall's size and a frame scale would be one unknown).
-    problems = [eqx_set_free(p, 3, 0.0) for p in problems]
-    so = settings["solver"]
-    return fit.fit_cavity(problems, template, [f.fit["params"] for f in fits],
-                          rtol=so["rtol"], atol=so["atol"], max_steps=so["max_steps"])
+def estimate_cavity_photo(lum, wall, settings, family, order, bounces=None, outline=None,
+                          photo="photo"):
+    """estimate-source on one photo of a wall to be fitted: the similarity map (the scale
+    from ``wall``'s mean radius), the outline's own wall as the model's wall."""
+    from caustic_fit import outline as ol
+    from caustic_fit import ridges
+
+    if outline is None:
+        cx, cy, A, B, _ = ol.footprint_ellipse(wall)
+        outline = ol.find_outline(lum, cavity_aspect=B / A)
+    del ridges
+    start = outline_wall(outline, similarity_map(outline, wall), family, order)
+    return estimate_photo(lum, start, settings, bounces, outline, photo, similarity=True,
+                          reflectivity=False)
 
 
-def eqx_set_free(problem, index, value):
+def fit_cavity_photos(fits, settings):
+    """The joint wall fit over ``PhotoFit``s (each with its converged source fit), from the
+    first photo's outline wall. The frames' scale and rotation are held: the scale comes
+    from the spec (the caustic is scale-free, so the wall's size and a frame scale would be
+    one unknown) and the wall's own angle carries the rotation."""
     import equinox as eqx
 
-    return eqx.tree_at(lambda p: p.frame_free, problem, problem.frame_free.at[index].set(value))
+    problems = [eqx.tree_at(lambda p: p.frame_free, f.fit["problem"],
+                            f.fit["problem"].frame_free.at[2:].set(0.0)) for f in fits]
+    so = settings["solver"]
+    return fit.fit_cavity(problems, fits[0].wall, [f.fit["params"] for f in fits],
+                          rtol=so["rtol"], atol=so["atol"], max_steps=so["max_steps"])
 
 
 def cavity_doc(res, fits, docs):
