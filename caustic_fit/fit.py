@@ -407,6 +407,7 @@ class CavityProblem(eqx.Module):
     photos: FitProblem
     template: eqx.Module
     barrier: jax.Array  # weight of the convexity barrier rows (Fourier)
+    size: jax.Array  # (2,) the wall's mean radius from the outline, and its sigma
 
 
 def wall_of(shape, template):
@@ -427,7 +428,11 @@ def shape_of(wall):
 def _cavity_rows(params, problem, rows):
     wall = wall_of(params.shape, problem.template)
     per_photo = jax.vmap(lambda s, p: rows(s, p, wall))(params.sources, problem.photos)
-    out = [per_photo.reshape(-1)]
+    # The size comes from the outline (the similarity map's scale): the caustic is nearly
+    # scale-free, and left to itself it moved both axes of an ellipse by 0.27% on renders.
+    noise = jnp.mean(problem.photos.noise)
+    size = noise * (wall.mean_radius() - problem.size[0]) / problem.size[1]
+    out = [per_photo.reshape(-1), size[None]]
     if isinstance(problem.template, Fourier):
         # Convex by construction in practice: rows that grow without bound as the radius
         # of curvature falls below 5% of r0 (zero above it), so no step can cross rho = 0.
@@ -444,7 +449,9 @@ def cavity_residuals(params, problem):
 
 def cavity_data_rows(params, problem):
     wall = wall_of(params.shape, problem.template)
-    return jax.vmap(lambda s, p: data_rows(s, p, wall))(params.sources, problem.photos).reshape(-1)
+    rows = jax.vmap(lambda s, p: data_rows(s, p, wall))(params.sources, problem.photos)
+    size = jnp.mean(problem.photos.noise) * (wall.mean_radius() - problem.size[0]) / problem.size[1]
+    return jnp.concatenate([rows.reshape(-1), size[None]])
 
 
 def stack_problems(problems):
@@ -464,7 +471,7 @@ def stack_problems(problems):
 
 
 def fit_cavity(photos, template, sources, rtol=1e-6, atol=1e-8, max_steps=200,
-               widen=(5.0, 1.0)):
+               widen=(5.0, 1.0), size_sigma=3e-4):
     """Fit the wall's shape jointly over photos of one wall lit from different places.
 
     Arguments:
@@ -476,6 +483,8 @@ def fit_cavity(photos, template, sources, rtol=1e-6, atol=1e-8, max_steps=200,
         sources: list of SourceParams, the per-photo starts (from ``fit_source``).
         widen: the stages' Cauchy scales, as multiples of each photo's own: a wide first
             stage smooths the nearest-point landscape while the wall is still far off.
+        size_sigma: prior sigma of the wall's mean radius about the template's, as a
+            fraction (the outline measures it to a few 1e-4).
 
     Returns:
         dict with "wall" (the fitted wall), "shape", "shape_sigma" (same order as
@@ -489,9 +498,11 @@ def fit_cavity(photos, template, sources, rtol=1e-6, atol=1e-8, max_steps=200,
     params = y0 = CavityParams(shape_of(template), batched)
     steps = 0
     for factor in widen:
+        radius = template.mean_radius()
         problem = CavityProblem(eqx.tree_at(lambda p: p.robust_scale, stacked,
                                             stacked.robust_scale * factor),
-                                template, jnp.asarray(1.0))
+                                template, jnp.asarray(1.0),
+                                jnp.stack([radius, size_sigma * radius]))
         params, result, final, n = _solve(params, problem, cavity_residuals, jnp.asarray(rtol),
                                           jnp.asarray(atol), max_steps)
         steps += int(n)

@@ -42,3 +42,21 @@ def test_installed_package_finds_its_model_files_from_any_folder(wheel, tmp_path
     assert proc.returncode == 0, proc.stderr
     folder, radius = proc.stdout.split()
     assert Path(folder).is_relative_to(target) and float(radius) == 40.0
+
+
+def test_demo_runs_from_the_installed_wheel_in_any_folder(wheel, tmp_path):
+    import os
+
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target",
+                    str(target), str(wheel)], check=True)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    env = {"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin",
+           "CAUSTIC_FIT_CACHE": os.environ["CAUSTIC_FIT_CACHE"]}
+    proc = subprocess.run([sys.executable, "-m", "caustic_fit.cli", "demo"], cwd=elsewhere,
+                          capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert (elsewhere / "demo.png").is_file() and (elsewhere / "demo-overlay.png").is_file()
+    row = [ln for ln in proc.stdout.splitlines() if ln.startswith("demo ")][0]
+    assert row.split()[-1] == "ok"

@@ -1,0 +1,59 @@
+"""Benchmark: estimate-source on an 800 x 800 px photo, cold and warm, by stage.
+
+Renders model/scenes/demo.toml once, then runs the estimate-source stages in a fresh
+process twice: first with an empty JAX compilation cache (cold: tracing and compiling
+included), then with the cache the first run filled (warm: a new process, as a user's
+second call). Prints each stage's wall time and the total (targets: <= 20 s cold,
+<= 3 s warm).
+"""
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+CHILD = r"""
+import json, sys, time
+t0 = time.perf_counter()
+from caustic_fit import imageio, io, pipeline, fit, ridges
+t1 = time.perf_counter()
+settings = pipeline.load_settings("estimate-source")
+wall = io.wall_from_spec("circle:radius=40")
+lum = imageio.read_photo(sys.argv[1], gamma=2.2)
+t2 = time.perf_counter()
+ellipse, pmap, r, points, _ = pipeline.measure(lum, wall, settings)
+t3 = time.perf_counter()
+R = float(wall.mean_radius())
+res = fit.fit_source(points, wall, 2, robust_scale=settings["robust"]["scale"] * R,
+                     **pipeline._fit_options(settings))
+t4 = time.perf_counter()
+refl = pipeline._reflectivity(lum, pmap, wall, res, 2, r, ellipse, res["problem"])
+t5 = time.perf_counter()
+print(json.dumps({"import": t1 - t0, "read": t2 - t1, "outline+ridges": t3 - t2,
+                  "fit": t4 - t3, "reflectivity": t5 - t4, "total": t5 - t0,
+                  "converged": res["converged"], "points": len(points)}))
+"""
+
+
+def main():
+    from caustic_fit import render
+
+    scene = render.load_scene(render.scene_path("demo"))
+    with tempfile.TemporaryDirectory() as tmp:
+        photo = Path(tmp) / "demo.png"
+        render.write_image(photo, render.render(scene).image, scene)
+        env = dict(os.environ, CAUSTIC_FIT_CACHE=str(Path(tmp) / "cache"))
+        for label in ("cold", "warm", "warm"):
+            out = subprocess.run([sys.executable, "-c", CHILD, str(photo)], env=env,
+                                 capture_output=True, text=True, check=True).stdout
+            t = json.loads(out.strip().splitlines()[-1])
+            stages = ", ".join(f"{k} {t[k]:.2f} s" for k in
+                               ("import", "read", "outline+ridges", "fit", "reflectivity"))
+            print(f"{label}: total {t['total']:.2f} s ({stages}); {t['points']} points, "
+                  f"converged {t['converged']} (targets: cold <= 20 s, warm <= 3 s)")
+
+
+if __name__ == "__main__":
+    main()
