@@ -14,7 +14,6 @@ import copy
 import dataclasses
 import math
 import sys
-import tempfile
 import tomllib
 from pathlib import Path
 
@@ -200,8 +199,6 @@ def estimate_photo(lum, wall, settings, bounces=None, outline=None, photo="photo
     Raises:
         RunError, InputError: see ``measure``.
     """
-    from caustic_fit import ridges as rd
-
     bounces = settings["model"]["bounces"] if bounces is None else int(bounces)
     ellipse, pmap, r, points, _ = measure(lum, wall, settings, outline, similarity)
     R = float(wall.mean_radius())
@@ -216,6 +213,12 @@ def estimate_photo(lum, wall, settings, bounces=None, outline=None, photo="photo
         # Ridge points that no caustic of the model passes through: edges, glints, noise.
         raise RunError(f"no caustic ridges found: only {int(inlier.sum())} of {len(d)} ridge "
                        "points lie on the best-fitting model caustic")
+    # Neighbouring ridge points share their noise: the sigmas of independent rows are
+    # inflated by the residuals' correlation along the ridges (only the inliers: an
+    # outlier's offset is no noise).
+    tau = fit.correlation_factor(np.where(inlier, d, np.nan)[inlier])
+    res["sigma"] = jax.tree_util.tree_map(lambda v: v * math.sqrt(tau), res["sigma"])
+    res["covariance"] = res["covariance"] * tau
     src, src_px = source_doc(res, wall, pmap)
     refl = None
     if reflectivity and settings["reflectivity"]["enabled"]:
@@ -230,7 +233,8 @@ def estimate_photo(lum, wall, settings, bounces=None, outline=None, photo="photo
         "fit": {"converged": res["converged"],
                 "rms_px": float(np.sqrt(np.mean(d[inlier] ** 2))) if inlier.any() else None,
                 "points": int(len(points)), "inliers": int(inlier.sum()), "bounces": bounces,
-                "noise_px": res["noise"] * scale, "cost": res["cost"],
+                "noise_px": res["noise"] * scale, "correlation_factor": tau,
+                "cost": res["cost"],
                 "start_cost": res["start_cost"], "steps": res["steps"],
                 "frame": _frame_doc(res["params"], problem),
                 "alternatives": [{"from_deg": math.degrees(float(a.from_angle)),
@@ -238,7 +242,6 @@ def estimate_photo(lum, wall, settings, bounces=None, outline=None, photo="photo
                                  for a in res["alternatives"]],
                 "message": res["message"] or "converged"},
     }
-    del rd
     return PhotoFit(str(photo), lum, ellipse, pmap, r, points, wall, bounces, res, d, refl, doc)
 
 
@@ -299,13 +302,11 @@ def draw_fit(path, pf, samples=2000):
         color = BOUNCE_COLORS[k % len(BOUNCE_COLORS)]
         cv2.polylines(im, _runs(px[k], drawn[k]), False, color, 1, cv2.LINE_AA, 4)
     noise = max(pf.fit["noise"] * px_per_unit(pf.plane_map), 1e-6)
-    _, keep = np.unique(np.round(pf.points, 9), axis=0, return_index=True)
     pts = pf.plane_map.to_image(pf.points)
     t = np.clip(np.abs(pf.residual_px) / (3 * noise), 0, 1)
     for (u, v), w in zip(pts, t):
         cv2.circle(im, (int(round(u * 16)), int(round(v * 16))), 16, (0, int(255 * (1 - w)), int(255 * w)),
                    -1, cv2.LINE_AA, 4)
-    del keep
     h, w_ = im.shape[:2]
     centre = np.asarray(e.center)
     src_px = pf.doc["source_px"]
@@ -495,7 +496,8 @@ def run_estimate_source(args):
 
 def parse_family(text):
     """("ellipse", None) or ("fourier", K) from a --family spec."""
-    kind, spec = io.parse_spec(text) if ":" in text else (text.strip(), {})
+    spec = io.parse_spec(text) if ":" in text else {"kind": text.strip().lower()}
+    kind = spec.pop("kind")
     if kind == "ellipse" and not spec:
         return "ellipse", None
     if kind == "fourier" and set(spec) == {"order"}:
@@ -567,12 +569,10 @@ def estimate_cavity_photo(lum, wall, settings, family, order, bounces=None, outl
     """estimate-source on one photo of a wall to be fitted: the similarity map (the scale
     from ``wall``'s mean radius), the outline's own wall as the model's wall."""
     from caustic_fit import outline as ol
-    from caustic_fit import ridges
 
     if outline is None:
         cx, cy, A, B, _ = ol.footprint_ellipse(wall)
         outline = ol.find_outline(lum, cavity_aspect=B / A)
-    del ridges
     start = outline_wall(outline, similarity_map(outline, wall), family, order)
     return estimate_photo(lum, start, settings, bounces, outline, photo, similarity=True,
                           reflectivity=False)
@@ -637,5 +637,3 @@ def run_demo(args):
     print(f"wrote {out / 'demo.png'} and {out / 'demo-overlay.png'}")
     return 0 if row.get("converged") else 1
 
-
-del tempfile

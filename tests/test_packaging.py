@@ -29,12 +29,19 @@ def test_wheel_ships_model_and_pipelines(wheel):
     assert "caustic_fit/pipelines/README.md" in names
 
 
-def test_installed_package_finds_its_model_files_from_any_folder(wheel, tmp_path):
+@pytest.fixture
+def installed(wheel, tmp_path):
+    """The wheel installed into a folder of its own, and another empty folder to run in."""
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target",
                     str(target), str(wheel)], check=True)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
+    return target, elsewhere
+
+
+def test_installed_package_finds_its_model_files_from_any_folder(installed):
+    target, elsewhere = installed
     code = ("import caustic_fit.io as io; w = io.wall_from_spec('cup-4cm'); "
             "print(io.data_dir('model'), float(w.radius))")
     proc = subprocess.run([sys.executable, "-c", code], cwd=elsewhere, capture_output=True,
@@ -44,14 +51,10 @@ def test_installed_package_finds_its_model_files_from_any_folder(wheel, tmp_path
     assert Path(folder).is_relative_to(target) and float(radius) == 40.0
 
 
-def test_demo_runs_from_the_installed_wheel_in_any_folder(wheel, tmp_path):
+def test_demo_runs_from_the_installed_wheel_in_any_folder(installed):
     import os
 
-    target = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target",
-                    str(target), str(wheel)], check=True)
-    elsewhere = tmp_path / "elsewhere"
-    elsewhere.mkdir()
+    target, elsewhere = installed
     env = {"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin",
            "CAUSTIC_FIT_CACHE": os.environ["CAUSTIC_FIT_CACHE"]}
     proc = subprocess.run([sys.executable, "-m", "caustic_fit.cli", "demo"], cwd=elsewhere,

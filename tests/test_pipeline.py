@@ -117,3 +117,33 @@ def test_every_pipeline_file_has_every_setting(name):
     assert set(settings) >= {"extraction", "model", "starts", "solver", "robust", "frame",
                              "reflectivity"}
     assert np.all(np.diff(settings["starts"]["inverse_distances"]) > 0)
+
+
+def test_roundtrip_prints_truth_against_estimate(capsys, tmp_path):
+    import tomllib  # noqa: F401  (the scene file below is TOML)
+
+    scene = tmp_path / "cup.toml"
+    lines = []
+    for table, values in SCENE.items():
+        lines.append(f"[{table}]")
+        lines += [f"{k} = {v!r}" if not isinstance(v, str) else f'{k} = "{v}"'
+                  for k, v in values.items()]
+    scene.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "rt.json"
+    code, text, err = run(capsys, "roundtrip", scene, "--rays", 8_000_000, "--json", out)
+    assert code == 0, err
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["converged"] and row["position_error_px"] <= 1.5
+    assert row["truth"]["xy"] == [12.0, 6.0]
+    assert "cup" in text and text.splitlines()[-1].endswith("ok")
+
+
+@pytest.mark.parametrize("family, message", [
+    ("hyperbola", "expected 'ellipse' or 'fourier:order=K'"),
+    ("fourier:order=1", "order must be an integer in 2..32"),
+    ("fourier:order=2.5", "order must be an integer in 2..32"),
+])
+def test_fit_cavity_refuses_a_bad_family(capsys, photo, family, message):
+    code, _, err = run(capsys, "fit-cavity", photo, "--cavity", "circle:radius=40",
+                       "--family", family)
+    assert code == 2 and message in err and err.count("\n") == 1
