@@ -216,7 +216,7 @@ def estimate_photo(lum, wall, settings, bounces=None, outline=None, photo="photo
     # Neighbouring ridge points share their noise: the sigmas of independent rows are
     # inflated by the residuals' correlation along the ridges (only the inliers: an
     # outlier's offset is no noise).
-    tau = fit.correlation_factor(np.where(inlier, d, np.nan)[inlier])
+    tau = fit.correlation_factor(d[inlier])
     res["sigma"] = jax.tree_util.tree_map(lambda v: v * math.sqrt(tau), res["sigma"])
     res["covariance"] = res["covariance"] * tau
     src, src_px = source_doc(res, wall, pmap)
@@ -242,7 +242,20 @@ def estimate_photo(lum, wall, settings, bounces=None, outline=None, photo="photo
                                  for a in res["alternatives"]],
                 "message": res["message"] or "converged"},
     }
-    return PhotoFit(str(photo), lum, ellipse, pmap, r, points, wall, bounces, res, d, refl, doc)
+    return PhotoFit(str(photo), lum, ellipse, pmap, r, points, wall, bounces, res, d, refl,
+                    finite_or_null(doc))
+
+
+def finite_or_null(obj):
+    """``obj`` with every NaN or infinity replaced by None: a fit that failed half-way
+    reports null where it has no number, never NaN."""
+    if isinstance(obj, dict):
+        return {k: finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_or_null(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
 
 
 def _frame_doc(params, problem):
@@ -552,7 +565,7 @@ def run_fit_cavity(args):
     if not good:
         raise RunError("no photo gave a converged source fit: nothing to fit the wall to")
     res = fit_cavity_photos(good, settings)
-    doc = cavity_doc(res, good, docs)
+    doc = finite_or_null(cavity_doc(res, good, docs))
     _write(args, doc)
     if args.json != "-":
         print(f"wall: {io.wall_to_dict(res['wall'])}; {doc['fit']['message']} "

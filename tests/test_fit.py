@@ -32,6 +32,7 @@ def test_fit_recovers_a_known_source(from_angle, inverse_distance):
     assert float(s.from_angle) < 1e-3 and float(s.inverse_distance) < 1e-2
 
 
+@pytest.mark.slow  # 100 s on 2 cores, nearly all of it compiling the joint solver
 def test_fit_cavity_recovers_an_ellipse_from_two_sources():
     """Two photos' ridge points sampled from a known ellipse's caustics (noise 0.03 at
     R = 40, i.e. 0.25 px at 8 px/mm); the fit starts from an ellipse 0.4% and 0.5 deg off

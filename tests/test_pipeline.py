@@ -147,3 +147,8 @@ def test_fit_cavity_refuses_a_bad_family(capsys, photo, family, message):
     code, _, err = run(capsys, "fit-cavity", photo, "--cavity", "circle:radius=40",
                        "--family", family)
     assert code == 2 and message in err and err.count("\n") == 1
+
+
+def test_no_nan_reaches_a_document():
+    doc = {"a": [1.0, float("nan")], "b": {"c": float("inf"), "d": "x", "e": 2}}
+    assert pipeline.finite_or_null(doc) == {"a": [1.0, None], "b": {"c": None, "d": "x", "e": 2}}
