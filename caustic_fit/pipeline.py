@@ -399,7 +399,9 @@ def add_commands(sub):
     p.add_argument("scenes", nargs="+", metavar="SCENE", help="scene TOML files or names")
     p.add_argument("--repeats", type=io.int_at_least(1), default=1, metavar="N",
                    help="renders per scene with different noise seeds (default 1)")
-    p.add_argument("--rays", metavar="N", help="rays per render (default: the scene's)")
+    from caustic_fit.render import _count
+
+    p.add_argument("--rays", type=_count, metavar="N", help="rays per render (default: the scene's)")
     p.add_argument("--pipeline", metavar="TOML", help="settings overriding pipelines/roundtrip.toml")
     p.add_argument("--json", metavar="PATH", help="write the table as JSON ('-': stdout)")
     p.set_defaults(func=run_roundtrip)
@@ -472,8 +474,6 @@ def _write(args, doc):
 
 
 def _summary_line(doc):
-    if "error" in doc:
-        return f"{doc['photo']}: {doc['error']}"
     s, f = doc["source"], doc["fit"]
     where = (f"({s['x']:.3f} +- {s['sigma']['x']:.3f}, {s['y']:.3f} +- {s['sigma']['y']:.3f})"
              if s["kind"] == "point" else "parallel light")
@@ -482,7 +482,8 @@ def _summary_line(doc):
          else f"r: {refl['reason']}" if refl else "r: not measured")
     return (f"{doc['photo']}: source {where}, from {s['from_deg']:.3f} +- "
             f"{s['sigma']['from_deg']:.3f} deg, inverse_distance {s['inverse_distance']:.4f} +- "
-            f"{s['sigma']['inverse_distance']:.4f}; {r}; rms {f['rms_px'] or float('nan'):.3f} px "
+            f"{s['sigma']['inverse_distance']:.4f}; {r}; rms "
+            f"{'-' if f['rms_px'] is None else format(f['rms_px'], '.3f')} px "
             f"over {f['inliers']}/{f['points']} points, {f['message']}")
 
 
@@ -503,7 +504,8 @@ def run_estimate_source(args):
     _write(args, {"photos": docs} if many else docs[0])
     if args.json != "-":
         for doc in docs:
-            print(_summary_line(doc))
+            if "error" not in doc:  # a failed photo has had its line on stderr
+                print(_summary_line(doc))
     return code
 
 
@@ -627,8 +629,7 @@ def run_roundtrip(args):
     from caustic_fit import roundtrip
 
     settings = load_settings("roundtrip", args.pipeline)
-    rays = None if args.rays is None else io.int_at_least(1)(args.rays)
-    rows = roundtrip.run(args.scenes, settings, repeats=args.repeats, rays=rays)
+    rows = roundtrip.run(args.scenes, settings, repeats=args.repeats, rays=args.rays)
     _write(args, {"rows": rows})
     if args.json != "-":
         print(roundtrip.table(rows))

@@ -120,6 +120,6 @@ def table(rows):
             f"{s['from_deg']:10.4f} +- {sg['from_deg']:6.4f} {zf:6.2f}  "
             f"{t['inverse_distance']:7.4f} {s['inverse_distance']:7.4f} +- "
             f"{sg['inverse_distance']:6.4f} {zq:6.2f}  {pos}  {t['reflectivity']:6.3f} "
-            f"{rtxt:>14}  {r['rms_px'] or float('nan'):6.3f}  "
+            f"{rtxt:>14}  {'-' if r['rms_px'] is None else format(r['rms_px'], '6.3f'):>6}  "
             f"{'ok' if r['converged'] else r.get('message', 'failed')}")
     return "\n".join(lines)
