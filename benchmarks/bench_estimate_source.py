@@ -23,7 +23,7 @@ settings = pipeline.load_settings("estimate-source")
 wall = io.wall_from_spec("circle:radius=40")
 lum = imageio.read_photo(sys.argv[1], gamma=2.2)
 t2 = time.perf_counter()
-ellipse, pmap, r, points, _ = pipeline.measure(lum, wall, settings)
+ellipse, pmap, r, points = pipeline.measure(lum, wall, settings)
 t3 = time.perf_counter()
 R = float(wall.mean_radius())
 res = fit.fit_source(points, wall, 2, robust_scale=settings["robust"]["scale"] * R,

@@ -20,7 +20,7 @@ def main():
     ap.add_argument("--n", type=int, default=30)
     ap.add_argument("--rays", type=int, default=None)
     args = ap.parse_args()
-    rows = roundtrip.run([args.scene] * 1, pipeline.load_settings("roundtrip"),
+    rows = roundtrip.run([args.scene], pipeline.load_settings("roundtrip"),
                          repeats=args.n, rays=args.rays)
     ok = [r for r in rows if r.get("converged")]
     print(f"{args.scene}: {len(ok)}/{len(rows)} converged")

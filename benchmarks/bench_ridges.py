@@ -11,7 +11,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from caustic_fit import imageio, io, outline, render, ridges
+from caustic_fit import imageio, outline, render, ridges
 
 SCENES = {  # name: (width, height, px_per_mm, rays, target)
     "12 MP": (4000, 3000, 30.0, 40_000_000, "<= 1.5 s"),
@@ -31,7 +31,6 @@ def scene(width, height, px_per_mm, rays):
 
 
 def main():
-    wall = io.wall_from_spec("circle:radius=40")
     with tempfile.TemporaryDirectory() as tmp:
         for name, (width, height, px_per_mm, rays, target) in SCENES.items():
             sc = scene(width, height, px_per_mm, rays)

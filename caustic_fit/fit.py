@@ -20,7 +20,8 @@ batch; Levenberg-Marquardt (optimistix, ``throw=False``, the result checked) the
 from the best distinct starts, one compiled solve reused for every start and for the
 second pass that reweights the priors. Uncertainty: s^2 (J^T J)^-1 from the Jacobian of
 the point and prior rows at the optimum, s^2 the robust residual variance;
-``benchmarks/bench_fit_uncertainty.py`` checks it against the spread over noise
+``benchmarks/bench_fit_uncertainty.py`` (model points) and ``bench_fit_sigma.py`` (renders,
+with the correlation factor of ``correlation_factor``) check it against the spread over noise
 realisations.
 
 ``fit_cavity`` fits the wall's shape (ellipse axes, or Fourier coefficients) jointly over
@@ -228,6 +229,19 @@ def _sigma(params, problem, rows, points):
     return unravel(jnp.sqrt(jnp.clip(jnp.diag(cov), 0.0))), cov
 
 
+def _verdict(result, final, start_cost, tree):
+    """(converged, message) of a solve: the solver's result, a finite end (cost and every
+    leaf of ``tree``), and a cost that ended at or below the start's."""
+    if result != optx.RESULTS.successful:
+        return False, optx.RESULTS[result]
+    if not (np.isfinite(final) and all(np.all(np.isfinite(np.asarray(v)))
+                                       for v in jax.tree_util.tree_leaves(tree))):
+        return False, "the fit ended with a non-finite value"
+    if final > start_cost:
+        return False, "the fit ended above its starting cost"
+    return True, ""
+
+
 def start_grid(azimuths=24, inverse_distances=(0.0, 0.4, 0.8, 1.25, 1.7, 2.4, 3.5, 6.0)):
     """A batched SourceParams over the (from_angle, inverse_distance) grid."""
     a = np.linspace(-np.pi, np.pi, azimuths, endpoint=False)
@@ -356,14 +370,8 @@ def fit_source(points, wall, bounces=1, samples=720, robust_scale=None, coverage
                                             jnp.asarray(atol), max_steps)
     sigma, cov = _sigma(params, problem, data_rows, jnp.sum(problem.weight))
     final = float(final)
-    ok = result == optx.RESULTS.successful and result2 == optx.RESULTS.successful
     failed = result if result != optx.RESULTS.successful else result2
-    finite = np.isfinite(final) and all(np.all(np.isfinite(np.asarray(v)))
-                                        for v in jax.tree_util.tree_leaves((params, sigma)))
-    converged = bool(ok) and finite and final <= start_cost
-    message = ("" if converged else optx.RESULTS[failed] if not ok
-               else "the fit ended with a non-finite value" if not finite
-               else "the fit ended above its starting cost")
+    converged, message = _verdict(failed, final, start_cost, (params, sigma))
     close = [normalized(solved[i][0]) for i in range(len(solved)) if i != best
              and cost[i] <= 1.01 * cost[best]
              and abs(float(solved[i][0].inverse_distance - params.inverse_distance)) > 0.02]
@@ -406,7 +414,6 @@ class CavityProblem(eqx.Module):
 
     photos: FitProblem
     template: eqx.Module
-    barrier: jax.Array  # weight of the convexity barrier rows (Fourier)
     size: jax.Array  # (2,) the wall's mean radius from the outline, and its sigma
 
 
@@ -425,33 +432,32 @@ def shape_of(wall):
     return jnp.concatenate([wall.r0[None], wall.c, wall.s])
 
 
-def _cavity_rows(params, problem, rows):
+def _joint_rows(params, problem, rows):
+    """The wall, and the rows of every photo (``rows``: residuals or data_rows) with the
+    prior row of the wall's size."""
     wall = wall_of(params.shape, problem.template)
     per_photo = jax.vmap(lambda s, p: rows(s, p, wall))(params.sources, problem.photos)
     # The size comes from the outline (the similarity map's scale): the caustic is nearly
     # scale-free, and left to itself it moved both axes of an ellipse by 0.27% on renders.
     noise = jnp.mean(problem.photos.noise)
     size = noise * (wall.mean_radius() - problem.size[0]) / problem.size[1]
-    out = [per_photo.reshape(-1), size[None]]
+    return wall, [per_photo.reshape(-1), size[None]]
+
+
+def cavity_residuals(params, problem):
+    wall, out = _joint_rows(params, problem, residuals)
     if isinstance(problem.template, Fourier):
         # Convex by construction in practice: rows that grow without bound as the radius
         # of curvature falls below 5% of r0 (zero above it), so no step can cross rho = 0.
         theta = jnp.linspace(-jnp.pi, jnp.pi, 256, endpoint=False)
         rho = wall.curvature_radius(theta)
         floor = 0.05 * params.shape[0]
-        out.append(problem.barrier * jnp.maximum(floor - rho, 0.0) / jnp.maximum(rho, 1e-3 * floor))
+        out.append(jnp.maximum(floor - rho, 0.0) / jnp.maximum(rho, 1e-3 * floor))
     return jnp.concatenate(out)
 
 
-def cavity_residuals(params, problem):
-    return _cavity_rows(params, problem, residuals)
-
-
 def cavity_data_rows(params, problem):
-    wall = wall_of(params.shape, problem.template)
-    rows = jax.vmap(lambda s, p: data_rows(s, p, wall))(params.sources, problem.photos)
-    size = jnp.mean(problem.photos.noise) * (wall.mean_radius() - problem.size[0]) / problem.size[1]
-    return jnp.concatenate([rows.reshape(-1), size[None]])
+    return jnp.concatenate(_joint_rows(params, problem, data_rows)[1])
 
 
 def stack_problems(problems):
@@ -497,12 +503,11 @@ def fit_cavity(photos, template, sources, rtol=1e-6, atol=1e-8, max_steps=200,
     batched = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *sources)
     params = y0 = CavityParams(shape_of(template), batched)
     steps = 0
+    radius = template.mean_radius()
     for factor in widen:
-        radius = template.mean_radius()
         problem = CavityProblem(eqx.tree_at(lambda p: p.robust_scale, stacked,
                                             stacked.robust_scale * factor),
-                                template, jnp.asarray(1.0),
-                                jnp.stack([radius, size_sigma * radius]))
+                                template, jnp.stack([radius, size_sigma * radius]))
         params, result, final, n = _solve(params, problem, cavity_residuals, jnp.asarray(rtol),
                                           jnp.asarray(atol), max_steps)
         steps += int(n)
@@ -510,16 +515,10 @@ def fit_cavity(photos, template, sources, rtol=1e-6, atol=1e-8, max_steps=200,
     sigma, _ = _sigma(params, problem, cavity_data_rows,
                       jnp.sum(stacked.weight))
     final = float(final)
-    ok = result == optx.RESULTS.successful
-    finite = np.isfinite(final) and all(np.all(np.isfinite(np.asarray(v)))
-                                        for v in jax.tree_util.tree_leaves((params, sigma)))
     wall = wall_of(params.shape, template)
-    convex = float(wall.min_curvature_radius()[1]) > 0
-    converged = bool(ok) and finite and final <= start_cost and convex
-    message = ("" if converged else optx.RESULTS[result] if not ok
-               else "the fit ended with a non-finite value" if not finite
-               else "the fitted wall is not convex" if not convex
-               else "the fit ended above its starting cost")
+    converged, message = _verdict(result, final, start_cost, (params, sigma))
+    if converged and not float(wall.min_curvature_radius()[1]) > 0:
+        converged, message = False, "the fitted wall is not convex"
     n = len(photos)
     return {
         "wall": wall,

@@ -144,7 +144,7 @@ def measure(lum, wall, settings, outline=None, similarity=False):
     keep = np.arange(len(points))
     if len(points) > ex["max_points"]:  # evenly thinned, so the fit's cost stays bounded
         keep = np.linspace(0, len(points) - 1, ex["max_points"]).round().astype(int)
-    return ellipse, pmap, r, points[keep], keep
+    return ellipse, pmap, r, points[keep]
 
 
 def source_position(params, wall, cov):
@@ -153,7 +153,7 @@ def source_position(params, wall, cov):
     flat, unravel = jax.flatten_util.ravel_pytree(params)
     if float(params.inverse_distance) <= 0:
         return None, None
-    where = lambda v: unravel(v).source(wall).position  # noqa: E731 (evaluated once)
+    where = lambda v: unravel(v).source(wall).position  # noqa: E731
     J = np.asarray(jax.jacfwd(where)(flat))
     return np.asarray(where(flat)), J @ cov @ J.T
 
@@ -200,7 +200,7 @@ def estimate_photo(lum, wall, settings, bounces=None, outline=None, photo="photo
         RunError, InputError: see ``measure``.
     """
     bounces = settings["model"]["bounces"] if bounces is None else int(bounces)
-    ellipse, pmap, r, points, _ = measure(lum, wall, settings, outline, similarity)
+    ellipse, pmap, r, points = measure(lum, wall, settings, outline, similarity)
     R = float(wall.mean_radius())
     res = fit.fit_source(points, wall, bounces, robust_scale=settings["robust"]["scale"] * R,
                          **_fit_options(settings))
@@ -283,12 +283,6 @@ def _reflectivity(lum, pmap, wall, res, bounces, r, ellipse, problem):
 # ---------------------------------------------------------------------------------------
 
 
-def _display(lum):
-    top = max(float(np.percentile(lum, 99.7)), 1e-6)
-    g = (np.clip(lum / top, 0, 1) ** (1 / 2.2) * 255).astype(np.uint8)
-    return cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
-
-
 def _runs(px, ok):
     """The runs of consecutive True samples of one curve, as int32 point arrays (x16)."""
     edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(int), [0]])))
@@ -302,8 +296,9 @@ def draw_fit(path, pf, samples=2000):
     at 3 noise widths and beyond) and the source (a cross, or an arrow toward it from the
     centre when it lies outside the picture or the light is parallel)."""
     from caustic_fit.caustic import caustics, theta_grid
+    from caustic_fit.ridges import display_image
 
-    im = _display(pf.lum)
+    im = display_image(pf.lum)
     e = pf.outline
     cv2.ellipse(im, ((e.center[0], e.center[1]), (2 * e.axes[0], 2 * e.axes[1]), e.angle_deg),
                 (160, 160, 160), 1, cv2.LINE_AA)

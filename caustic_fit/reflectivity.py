@@ -172,7 +172,7 @@ def focusing(g, source, wall):
     ``lit_normal`` (N, M, 2) the unit normal toward the lit side (mm frame); ``rho``
     (N, M) the caustic's radius of curvature (mm).
     """
-    C, dC, r, dr = g["points"], g["dpoints"], g["directions"], g["ddirections"]
+    dC, r, dr = g["dpoints"], g["directions"], g["ddirections"]
     beta1 = r[..., 0] * dr[..., 1] - r[..., 1] * dr[..., 0]  # d(ray angle)/d theta1
     s1 = np.sum(dC * r, -1)  # d(arc length)/d theta1, signed
     d, dX1 = g["incident"], g["dx1"]

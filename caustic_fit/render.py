@@ -45,7 +45,6 @@ number of rays.
 import argparse
 import dataclasses
 import math
-import os
 import sys
 import threading
 import time

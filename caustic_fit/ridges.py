@@ -645,14 +645,20 @@ def ridges_json(ellipse, pmap, r):
     }
 
 
+def display_image(lum):
+    """A linear luminance image as 8-bit BGR for overlays: the 99.7th percentile to white,
+    display gamma 2.2."""
+    top = max(float(np.percentile(lum, 99.7)), 1e-6)
+    g = (np.clip(lum / top, 0, 1) ** (1 / 2.2) * 255).astype(np.uint8)
+    return cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
+
+
 def draw_overlay(path, lum, ellipse, r):
     """Write a PNG of the photo (display gamma) with the outline (cyan), the wall band
     (blue) and the ridge polylines (red, green dots at the points)."""
     from caustic_fit import io
 
-    top = max(float(np.percentile(lum, 99.7)), 1e-6)
-    g = (np.clip(lum / top, 0, 1) ** (1 / 2.2) * 255).astype(np.uint8)
-    im = cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
+    im = display_image(lum)
     S = 4  # fixed-point shift: subpixel drawing
     box = ((ellipse.center[0], ellipse.center[1]), (2 * ellipse.axes[0], 2 * ellipse.axes[1]),
            ellipse.angle_deg)

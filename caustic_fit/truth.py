@@ -26,7 +26,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from caustic_fit import caustic as model
-from caustic_fit import io
 from caustic_fit.render import Orthographic, Pinhole, WallKernel, camera_matrix
 
 TRUTH_SAMPLES = 2048  # first-hit angles of the model's caustics in the sidecar

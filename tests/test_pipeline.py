@@ -120,8 +120,6 @@ def test_every_pipeline_file_has_every_setting(name):
 
 
 def test_roundtrip_prints_truth_against_estimate(capsys, tmp_path):
-    import tomllib  # noqa: F401  (the scene file below is TOML)
-
     scene = tmp_path / "cup.toml"
     lines = []
     for table, values in SCENE.items():
