@@ -595,11 +595,13 @@ def fit_cavity_photos(fits, settings):
     one unknown) and the wall's own angle carries the rotation."""
     import equinox as eqx
 
+    from caustic_fit.cavity_fit import fit_cavity
+
     problems = [eqx.tree_at(lambda p: p.frame_free, f.fit["problem"],
                             f.fit["problem"].frame_free.at[2:].set(0.0)) for f in fits]
     so = settings["solver"]
-    return fit.fit_cavity(problems, fits[0].wall, [f.fit["params"] for f in fits],
-                          rtol=so["rtol"], atol=so["atol"], max_steps=so["max_steps"])
+    return fit_cavity(problems, fits[0].wall, [f.fit["params"] for f in fits],
+                      rtol=so["rtol"], atol=so["atol"], max_steps=so["max_steps"])
 
 
 def cavity_doc(res, fits, docs):

@@ -41,6 +41,8 @@ def test_fit_cavity_recovers_an_ellipse_from_two_sources():
     (0.05% off here) limits how close the axes can come."""
     import equinox as eqx
 
+    from caustic_fit.cavity_fit import fit_cavity
+
     truth = cf.Ellipse(42.0, 38.0, pose=cf.Pose((0, 0), np.radians(30)))
     start = cf.Ellipse(42.15, 37.9, pose=cf.Pose((0, 0), np.radians(29.5)))
     problems, sources = [], []
@@ -54,7 +56,7 @@ def test_fit_cavity_recovers_an_ellipse_from_two_sources():
         problems.append(eqx.tree_at(lambda p: p.frame_free, r["problem"],
                                     r["problem"].frame_free.at[2:].set(0.0)))
         sources.append(r["params"])
-    res = fit.fit_cavity(problems, start, sources)
+    res = fit_cavity(problems, start, sources)
     assert res["converged"] and res["cost"] <= res["start_cost"]
     a, b, angle = res["shape"]
     assert abs(a / 42.0 - 1) < 2e-3 and abs(b / 38.0 - 1) < 2e-3
