@@ -560,6 +560,8 @@ def run_fit_cavity(args):
     docs, code = _each_photo(args, work, "fit-cavity")
     good = [fits[p] for p in args.photos if p in fits and fits[p].doc["fit"]["converged"]]
     if not good:
+        if code == 2:  # every photo was bad input, each already reported on its own line
+            return code
         raise RunError("no photo gave a converged source fit: nothing to fit the wall to")
     res = fit_cavity_photos(good, settings)
     doc = finite_or_null(cavity_doc(res, good, docs))

@@ -198,14 +198,14 @@ def test_undistorted_photo_is_a_pinhole_photo(tmp_path, photos):
                                      ["fit-cavity", "--family", "ellipse"]])
 def test_photo_commands_read_through_the_camera(tmp_path, photos, capsys, command):
     """Every command that reads photos passes ``--camera`` to the reading: a camera
-    calibrated for another image size stops the photo with that reason (exit 2 for a
-    single-photo command; fit-cavity then raises 'no photo gave a converged source fit',
-    exit 1 at present, which hides the input error's 2)."""
+    calibrated for another image size stops the photo with that reason, exit 2 (for
+    fit-cavity too: every photo was bad input, so there is no wall fit to fail)."""
     _, images, _ = photos
     photo, cam_file = tmp_path / "photo.png", tmp_path / "camera.toml"
     cv2.imwrite(str(photo), images[0])
     camera.save_camera(camera.Camera(K_TRUE, DIST_TRUE, (W // 2, H // 2)), cam_file)
     code = cli.main([command[0], str(photo), *command[1:], "--cavity", "circle:radius=40",
                      "--camera", str(cam_file)])
-    assert code == 2 or (command[0] == "fit-cavity" and code == 1)
-    assert "calibrated for 320 x 240 px" in capsys.readouterr().err
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "calibrated for 320 x 240 px" in err and "no photo gave" not in err
