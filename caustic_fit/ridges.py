@@ -265,14 +265,24 @@ def _parabola_min(values, grid):
     return grid[k] + np.clip(frac, -1, 1) * step
 
 
-def _fit_profiles(image, p, n, width, line, correct_bias, symmetric_ratio, min_points=1):
+def _steger_lead(scale, sigma):
+    """How far a fold's Steger point (Hessian scale s) lies beyond the image's own maximum,
+    toward the lit side, px: the maxima of the profile blurred to sqrt(s^2 + sigma^2) and
+    to sigma are PEAK_OFFSET times those widths from the caustic."""
+    return PEAK_OFFSET * (np.sqrt(scale * scale + sigma * sigma) - sigma)
+
+
+def _fit_profiles(image, p, n, scale, line, correct_bias, symmetric_ratio, min_points=1):
     """Lit side, sigma and caustic position along the normal (module docstring, step 4).
 
     Arguments:
         image: (H, W) float32 luminance the points were found in.
         p: (N, 2) Steger points (u, v), px. n: (N, 2) their unit normals.
-        width: (N,) half-width of each point's profile window, px (a few distinct values,
-            one per Hessian scale).
+        scale: (N,) the Hessian scale that found each point, px (a few distinct values). It
+            sets the profile window (half-width 1.5 + 2.5 scale, 3-9 px) and where the
+            fits look for the maximum: a fold's Steger point leads the image's maximum by
+            ``_steger_lead`` (up to 1.9 px at scale 2.5), so the shift grids are centred
+            there, per side and sigma.
         line: (N,) int, the polyline of each point (0 ... L - 1).
         correct_bias, symmetric_ratio: as in ``extract_ridges``.
         min_points: points of polylines left with fewer good fits are not refitted (they
@@ -282,29 +292,34 @@ def _fit_profiles(image, p, n, width, line, correct_bias, symmetric_ratio, min_p
         (position (N, 2), normal to the lit side (N, 2), sigma (N,), ok (N,) bool).
     """
     N = len(p)
+    width = np.clip(1.5 + 2.5 * scale, 3.0, 9.0)
     grid = np.linspace(-1.0, 1.0, 33)
     sig_grid = np.geomspace(0.35, 4.0, 12)  # px
-    shifts = np.linspace(-0.8, 0.8, 9)  # px: where the maximum may sit around the Steger point
+    shifts = np.linspace(-0.8, 0.8, 9)  # px: where the maximum may sit around its expected place
     S, D = (z.ravel() for z in np.meshgrid(sig_grid, shifts, indexing="ij"))
     Wg, Dg = (z.ravel() for z in np.meshgrid(np.geomspace(0.5, 4.0, 7), shifts, indexing="ij"))
     col = np.empty((2, N, len(sig_grid)))  # per side: rss over sigma at the best shift
     rss_min = np.empty((2, N))
     rss_g = np.empty(N)
     yp_all, yy_all, bases = np.empty((N, len(grid))), np.empty(N), {}
-    # the candidate shapes depend on a point only through its window, which is one of a
-    # few widths: per width all points share them and the fits are matrix products. Blocks
-    # of points keep the (points, candidates) arrays small: large temporaries cost more in
-    # fresh memory than in arithmetic on this machine
-    order = np.argsort(width, kind="stable")
-    for w in np.unique(width):
+    # the candidate shapes depend on a point only through its scale (window and lead),
+    # one of a few: per scale all points share them and the fits are matrix products.
+    # Blocks of points keep the (points, candidates) arrays small: large temporaries cost
+    # more in fresh memory than in arithmetic on this machine
+    order = np.argsort(scale, kind="stable")
+    for sc in np.unique(scale):
+        group = order[np.searchsorted(scale[order], sc, "left"):
+                      np.searchsorted(scale[order], sc, "right")]
+        w = width[group[0]]
         tw = grid * w
         bases[w] = basis = _background_basis(tw)
-        shapes = [caustic_profile(side * (tw[None, :] - (D - side * PEAK_OFFSET * S)[:, None])
-                                  / S[:, None]) for side in (1.0, -1.0)]
+        lead = _steger_lead(sc, S)
+        # the maximum at D - side * lead from the Steger point, the caustic PEAK_OFFSET * S
+        # beyond it toward the dark side
+        shapes = [caustic_profile(side * (tw[None, :] - (D - side * (lead + PEAK_OFFSET * S))
+                                          [:, None]) / S[:, None]) for side in (1.0, -1.0)]
         u = (tw[None, :] - Dg[:, None]) / Wg[:, None]
         gauss = np.exp(-0.5 * u * u)
-        group = order[np.searchsorted(width[order], w, "left"):
-                      np.searchsorted(width[order], w, "right")]
         for i in range(0, len(group), _CHUNK):
             sel = group[i:i + _CHUNK]
             q = (p[sel, None, :] + tw[None, :, None] * n[sel, None, :]).astype(np.float32)
@@ -352,16 +367,17 @@ def _fit_profiles(image, p, n, width, line, correct_bias, symmetric_ratio, min_p
     med[has] = (vals[lo[has]] + vals[hi[has]]) / 2
     sig_line[has[line]] = med[line[has[line]]]
     ok &= count[line] >= min_points
-    # refit x0 with sigma fixed, on a fine grid, then a parabola; only where the point is
-    # still kept (the others are dropped whatever their fit)
+    # refit x0 with sigma fixed, on a fine grid around the maximum's expected place, then a
+    # parabola; only where the point is still kept (the others are dropped whatever their fit)
     fine = np.linspace(-1.2, 1.2, 25)
+    centre = -side * _steger_lead(scale, sig_line)
     idx = np.flatnonzero(ok)
     rss_p = np.zeros((N, len(fine)))
     A_p = np.zeros((N, len(fine)))
-    # the shapes depend on (window, side, sigma): one set per polyline, side and scale,
+    # the shapes depend on (scale, side, sigma): one set per polyline, side and scale,
     # shared by many points, unless the lines are short (then per-point shapes are cheaper)
-    widths, wcode = np.unique(width, return_inverse=True)
-    key = (line[idx] * len(widths) + wcode.ravel()[idx]) * 2 + (side[idx] > 0)
+    scales, scode = np.unique(scale, return_inverse=True)
+    key = (line[idx] * len(scales) + scode.ravel()[idx]) * 2 + (side[idx] > 0)
     groups, first, inv = np.unique(key, return_index=True, return_inverse=True)
     if len(groups) <= len(idx) // 8:
         srt = np.argsort(inv.ravel(), kind="stable")
@@ -369,15 +385,16 @@ def _fit_profiles(image, p, n, width, line, correct_bias, symmetric_ratio, min_p
         for j, a, b in zip(idx[first], bounds[:-1], bounds[1:]):
             sel = idx[srt[a:b]]
             w, sd, sg = width[j], side[j], sig_line[j]
-            h = caustic_profile(sd * (grid[None, :] * w - fine[:, None]) / sg + PEAK_OFFSET)
+            h = caustic_profile(sd * (grid[None, :] * w - (centre[j] + fine)[:, None]) / sg
+                                + PEAK_OFFSET)
             rss_p[sel], A_p[sel] = _fit_shapes(yp_all[sel], yy_all[sel], h, bases[w])
     else:
         for w, basis in bases.items():
             sw = idx[width[idx] == w]
-            shift = grid[None, None, :] * w - fine[None, :, None]
             for i in range(0, len(sw), _CHUNK):
                 sel = sw[i:i + _CHUNK]
-                u = side[sel, None, None] * shift
+                u = grid[None, None, :] * w - (centre[sel, None, None] + fine[None, :, None])
+                u *= side[sel, None, None]
                 u /= sig_line[sel, None, None]
                 u += PEAK_OFFSET
                 rss_p[sel], A_p[sel] = _fit_shapes(yp_all[sel], yy_all[sel],
@@ -385,9 +402,12 @@ def _fit_profiles(image, p, n, width, line, correct_bias, symmetric_ratio, min_p
     rss_p = np.where(A_p > 0, rss_p, np.inf)
     k = np.argmin(rss_p, axis=1)
     # a minimum at the end of the grid (or none) is not a caustic profile
-    ok &= np.isfinite(rss_p[np.arange(N), k]) & (k > 0) & (k < len(fine) - 1)
-    rss_p = np.where(np.isfinite(rss_p), rss_p, 0.0)
-    x_best = -side * PEAK_OFFSET * sig_line + _parabola_min(rss_p, fine)
+    fin = np.isfinite(rss_p)
+    ok &= fin[np.arange(N), k] & (k > 0) & (k < len(fine) - 1)
+    # shifts where the fit needs a negative amplitude count as the row's worst, not as 0
+    # (the parabola must not run to them)
+    rss_p = np.where(fin, rss_p, np.max(np.where(fin, rss_p, 0.0), axis=1, keepdims=True))
+    x_best = -side * PEAK_OFFSET * sig_line + centre + _parabola_min(rss_p, fine)
     if not correct_bias:
         x_best = x_best + side * PEAK_OFFSET * sig_line  # the fitted profile's maximum
     pos = p + x_best[:, None] * n
@@ -566,8 +586,7 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
     r, c, v, t, sc, snr = r[order], c[order], v[order], t[order], sc[order], snr[order]
     p = np.stack([c + t * v[:, 0], r + t * v[:, 1]], 1).astype(np.float64)
     scale = np.asarray(scales)[sc]
-    width = np.clip(1.5 + 2.5 * scale, 3.0, 9.0)
-    pos, normal, sigma, ok = _fit_profiles(roi, p, v, width, line, correct_bias,
+    pos, normal, sigma, ok = _fit_profiles(roi, p, v, scale, line, correct_bias,
                                            symmetric_ratio, min_points)
     # drop failed fits, then polylines that became too short
     sel = np.flatnonzero(ok)

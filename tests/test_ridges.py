@@ -43,12 +43,7 @@ def measured(request):
 def test_median_distance_and_share_within_3px(measured):
     """Median <= 0.2 px on clean points; >= 80% of all points within 3 px (acceptance)."""
     s = measured[True]
-    ok = s["median"] <= 0.2 and s["within3"] >= 0.8
-    if measured["psf"] == 2.0:
-        # known gap (median 0.33 px, 79.9% within 3 px): this fails once it is met
-        assert not ok, "PSF 2 px now meets the acceptance: make it a plain assert"
-    else:
-        assert ok
+    assert s["median"] <= 0.2 and s["within3"] >= 0.8
 
 
 def test_bias_correction_is_real(measured):
