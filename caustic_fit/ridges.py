@@ -54,6 +54,14 @@ _CHUNK = 64  # points per block of the profile fits (BLAS stays single-threaded)
 REL_LOW, REL_HIGH, REL_PERCENTILE = 0.02, 0.1, 99.0  # relative threshold floors (extract_ridges)
 _WHITE_MEDIAN = 1.0  # median Hessian SNR (best scale) of pure white noise
 MIN_LENGTH = 15.0  # px: shortest polyline kept
+# fold consistency along a polyline (_fold_consistent): window (points), mean evidence
+# (noise^2 per point), its per-point clip, lit-side agreement, width factor
+FOLD_WINDOW, FOLD_EVIDENCE, FOLD_CLIP, FOLD_SIDE, FOLD_SCALE = 9, 1.5, 10.0, 0.7, 1.4
+JOIN_GAP = 4.0  # px: polyline ends this close (and facing) are joined; longer jumps split
+MAX_POSITION_SIGMA = 0.4  # px: the least precise point kept (extract_ridges)
+# the spread of ridge points about the true caustic over the standard error of the profile
+# fit computed as in _fit_profiles: 1.3-3, about 2, on the renders of tests/test_ridges.py
+_POSITION_GAIN = 2.0
 _NOISE_GAIN = 0.244  # std of s^1.5 * d2/dx2 (Gaussian s) of unit white noise, times s^1.5
 
 
@@ -227,6 +235,29 @@ def _sparse_hessian(blurred, r, c):
     return gx, gy, gxx, gxy, gyy
 
 
+def _steger(blurred, r, c, blob_ratio):
+    """Steger's test at integer pixels (r, c) of one blurred image (module docstring, step 2).
+
+    Returns:
+        (lam_min (M,), unit normal v (M, 2), offset t (M,) of the maximum along v, px;
+        ok (M,) bool: a ridge pixel, the maximum inside it, no blob).
+    """
+    gx, gy, gxx, gxy, gyy = _sparse_hessian(blurred, r, c)
+    root = np.hypot((gxx - gyy) / 2, gxy)
+    lam_min = (gxx + gyy) / 2 - root
+    lam_max = (gxx + gyy) / 2 + root
+    # eigenvector of lam_min: (gxy, lam_min - gxx) or (lam_min - gyy, gxy), the better one
+    v1 = np.stack([gxy, lam_min - gxx], 1)
+    v2 = np.stack([lam_min - gyy, gxy], 1)
+    v = np.where((np.abs(gxx - lam_min) > np.abs(gyy - lam_min))[:, None], v2, v1)
+    nrm = np.linalg.norm(v, axis=1)
+    v = np.where(nrm[:, None] > 0, v / np.maximum(nrm, 1e-30)[:, None], [1.0, 0.0])
+    t = -(gx * v[:, 0] + gy * v[:, 1]) / np.where(lam_min < 0, lam_min, -1e-30)
+    ok = (lam_min < 0) & (np.abs(t * v[:, 0]) <= 0.5) & (np.abs(t * v[:, 1]) <= 0.5)
+    ok &= lam_max / np.where(lam_min < 0, lam_min, -1) < blob_ratio
+    return lam_min, v, t, ok
+
+
 def _link(mask):
     """Polylines of an 8-connected thin mask: walk each component's outer contour and keep
     each pixel at its first visit; a jump in the walk (the contour coming back along a
@@ -247,6 +278,78 @@ def _link(mask):
     keep = np.sort(first[once])
     breaks = np.flatnonzero((np.diff(lab[keep]) != 0) | (np.diff(pos[keep]) != 1)) + 1
     return [ids[part] for part in np.split(keep, breaks)]
+
+
+def _join(p, lab, gap=None):
+    """Join polylines whose ends meet: within ``gap`` px, facing each other (directions
+    within 60 degrees of opposite). Pairs are taken nearest first, at most one per end,
+    never closing a loop.
+
+    Arguments:
+        p: (M, 2) points, px, each polyline a run of consecutive rows.
+        lab: (M,) int, the polyline of each point: runs labelled 0, 1, ... in order.
+        gap: px; JOIN_GAP when None.
+
+    Returns:
+        (order (M,) int, the rows in their new order; labels (M,) of the joined polylines,
+        again runs labelled 0, 1, ... in order).
+    """
+    gap = JOIN_GAP if gap is None else gap
+    M = len(p)
+    start = np.r_[0, np.flatnonzero(lab[1:] != lab[:-1]) + 1]
+    end = np.r_[start[1:], M]
+    L, n = len(start), end - start
+    back = np.minimum(2, n - 1)
+    E = np.concatenate([p[start], p[end - 1]])  # head of line k: end k, its tail: end L + k
+    D = np.concatenate([p[start] - p[start + back], p[end - 1] - p[end - 1 - back]])
+    D /= np.maximum(np.linalg.norm(D, axis=1), 1e-12)[:, None]
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(E).query_pairs(gap, output_type="ndarray")
+    partner = np.full(2 * L, -1)
+    if len(pairs):
+        a, b = pairs.T
+        dab = E[b] - E[a]
+        good = ((a % L) != (b % L)) & (n[a % L] > 1) & (n[b % L] > 1)
+        good &= np.einsum("ij,ij->i", D[a], D[b]) < -0.5
+        good &= (np.einsum("ij,ij->i", D[a], dab) >= 0) & (np.einsum("ij,ij->i", D[b], dab) <= 0)
+        a, b = a[good], b[good]
+        root = np.arange(L)
+
+        def find(k):
+            while root[k] != k:
+                root[k] = root[root[k]]
+                k = root[k]
+            return k
+
+        for i in np.argsort(np.hypot(*(E[b] - E[a]).T)):
+            x, y = a[i], b[i]
+            rx, ry = find(x % L), find(y % L)
+            if partner[x] < 0 and partner[y] < 0 and rx != ry:
+                partner[x], partner[y] = y, x
+                root[rx] = ry
+    pieces = {}  # first line of a chain -> rows in chain order
+    linked = (partner[:L] >= 0) | (partner[L:] >= 0)
+    for k in np.flatnonzero(~linked):
+        pieces[k] = np.arange(start[k], end[k])
+    done = ~linked
+    for k in np.flatnonzero(linked):
+        if done[k] or (partner[k] >= 0 and partner[L + k] >= 0):
+            continue  # walked already, or in the middle of a chain
+        rows, first, m, enter_head = [], k, k, partner[k] < 0
+        while True:
+            done[m] = True
+            seg = np.arange(start[m], end[m])
+            rows.append(seg if enter_head else seg[::-1])
+            out = partner[L + m] if enter_head else partner[m]  # the end we leave by
+            if out < 0:
+                break
+            m, enter_head = out % L, out < L
+        pieces[min(first, m)] = np.concatenate(rows)
+    keys = sorted(pieces)
+    order = np.concatenate([pieces[k] for k in keys])
+    labels = np.repeat(np.arange(len(keys)), [len(pieces[k]) for k in keys])
+    return order, labels
 
 
 def _arc_length(pts):
@@ -272,7 +375,64 @@ def _steger_lead(scale, sigma):
     return PEAK_OFFSET * (np.sqrt(scale * scale + sigma * sigma) - sigma)
 
 
-def _fit_profiles(image, p, n, scale, line, correct_bias, symmetric_ratio, min_points=1):
+def _run_mean(x, lab, half):
+    """Mean of x over a window of +-half neighbours inside each run of equal ``lab``
+    (x, lab (M,), runs consecutive; the window is cut at a run's ends)."""
+    m = len(x)
+    i = np.arange(m)
+    start = np.r_[0, np.flatnonzero(lab[1:] != lab[:-1]) + 1]
+    size = np.diff(np.r_[start, m])
+    first = np.repeat(start, size)
+    lo, hi = np.maximum(i - half, first), np.minimum(i + half + 1, first + np.repeat(size, size))
+    csum = np.r_[0.0, np.cumsum(x)]
+    return (csum[hi] - csum[lo]) / (hi - lo)
+
+
+def _fold_consistent(p, lit, line, ok, sigma, evidence, half=FOLD_WINDOW // 2):
+    """Which points look like a stretch of one fold caustic (module docstring, step 4).
+
+    Over a window of neighbours along the polyline (only points with ``ok``): (a) the fold
+    fits better than a symmetric bump by at least FOLD_EVIDENCE noise^2 per point on
+    average (per-point evidence clipped to +-FOLD_CLIP, so one bright point cannot carry
+    its neighbours); (b) the lit side stays on one side of the curve (mean sign of
+    tangent x lit normal at least FOLD_SIDE in size); (c) the fitted width is the image's
+    PSF width within a factor FOLD_SCALE (geometric mean over the window; the image's
+    width is the median over the points that pass (a) and (b)). Beyond a cusp, on a
+    glint's flank and where two folds merge into one ridge these fail: the profile there
+    is symmetric, its lit side random and its width too large.
+
+    Arguments:
+        p: (N, 2) points in polyline order. lit: (N, 2) unit normals to the lit side.
+        line: (N,) polyline of each point (runs). ok: (N,) bool, the points considered.
+        sigma: (N,) fitted width per point, px. evidence: (N,) (rss of the symmetric bump
+            - rss of the fold) / noise^2.
+
+    Returns:
+        (N,) bool, False where ``ok`` is False.
+    """
+    idx = np.flatnonzero(ok)
+    out = np.zeros(len(p), bool)
+    if len(idx) == 0:
+        return out
+    lab = line[idx]
+    ev = _run_mean(np.clip(np.nan_to_num(evidence[idx], posinf=FOLD_CLIP), -FOLD_CLIP,
+                           FOLD_CLIP), lab, half)
+    # tangent from the neighbours inside the run (one-sided at its ends)
+    j = np.arange(len(idx))
+    prev = np.where(np.r_[False, lab[1:] == lab[:-1]], j - 1, j)
+    nxt = np.where(np.r_[lab[1:] == lab[:-1], False], j + 1, j)
+    tg = p[idx[nxt]] - p[idx[prev]]
+    sign = np.sign(tg[:, 0] * lit[idx, 1] - tg[:, 1] * lit[idx, 0])
+    good = (ev >= FOLD_EVIDENCE) & (np.abs(_run_mean(sign, lab, half)) >= FOLD_SIDE)
+    if good.any():
+        logw = np.log(sigma[idx] / np.median(sigma[idx[good]]))
+        good &= np.abs(_run_mean(logw, lab, half)) <= np.log(FOLD_SCALE)
+    out[idx] = good
+    return out
+
+
+def _fit_profiles(image, p, n, scale, line, correct_bias, symmetric_ratio, noise,
+                  max_position_sigma=np.inf, min_points=1):
     """Lit side, sigma and caustic position along the normal (module docstring, step 4).
 
     Arguments:
@@ -285,6 +445,8 @@ def _fit_profiles(image, p, n, scale, line, correct_bias, symmetric_ratio, min_p
             there, per side and sigma.
         line: (N,) int, the polyline of each point (0 ... L - 1).
         correct_bias, symmetric_ratio: as in ``extract_ridges``.
+        noise: the image's noise std (the fold evidence is in units of its square).
+        max_position_sigma: as in ``extract_ridges``.
         min_points: points of polylines left with fewer good fits are not refitted (they
             come back not ok: the polyline is dropped in any case).
 
@@ -353,6 +515,8 @@ def _fit_profiles(image, p, n, scale, line, correct_bias, symmetric_ratio, min_p
     # a fold is one-sided: where a symmetric bump fits clearly better (the streak beyond a
     # cusp, a glint's flank, a thin bright line that is no caustic) the point is rejected
     ok &= rss0 <= symmetric_ratio * rss_g
+    gain = np.subtract(rss_g, rss0, out=np.zeros(N), where=ok)  # no inf - inf
+    ok &= _fold_consistent(p, n * side[:, None], line, ok, sigma, gain / noise ** 2)
     # one width per polyline: the median is stable where single fits are noisy
     sig_line = sigma.copy()
     L = int(line.max()) + 1 if N else 0
@@ -408,6 +572,16 @@ def _fit_profiles(image, p, n, scale, line, correct_bias, symmetric_ratio, min_p
     # (the parabola must not run to them)
     rss_p = np.where(fin, rss_p, np.max(np.where(fin, rss_p, 0.0), axis=1, keepdims=True))
     x_best = -side * PEAK_OFFSET * sig_line + centre + _parabola_min(rss_p, fine)
+    # the position's standard error from the rss curvature at the minimum: sigma_n^2 / a
+    # for rss = a (x - x0)^2 + ..., on the profile's ~16 / width samples per px (their
+    # noise is shared by neighbouring samples: roughly one independent sample per px), times
+    # _POSITION_GAIN
+    k = np.clip(np.argmin(rss_p, axis=1), 1, len(fine) - 2)
+    rows = np.arange(N)
+    curv = (rss_p[rows, k - 1] - 2 * rss_p[rows, k] + rss_p[rows, k + 1]) / (
+        2 * (fine[1] - fine[0]) ** 2)
+    ok &= _POSITION_GAIN * noise / np.sqrt(np.maximum(curv * 16 / width, 1e-300)) \
+        <= max_position_sigma
     if not correct_bias:
         x_best = x_best + side * PEAK_OFFSET * sig_line  # the fitted profile's maximum
     pos = p + x_best[:, None] * n
@@ -444,7 +618,8 @@ def _fit_shapes(yp, yy, h, basis):
 def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_ratio=0.5,
                    min_points=6, correct_bias=True, noise=None, symmetric_ratio=1.2,
                    rel_low=REL_LOW, rel_high=REL_HIGH, rel_percentile=REL_PERCENTILE,
-                   min_length=MIN_LENGTH, adapt_noise=True):
+                   min_length=MIN_LENGTH, adapt_noise=True,
+                   max_position_sigma=MAX_POSITION_SIGMA):
     """Find the caustic ridges of a linear-luminance image (see the module docstring).
 
     Arguments:
@@ -472,6 +647,10 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
         noise: the image's noise std; measured from the image when None.
         symmetric_ratio: reject a point whose one-sided fold fit leaves more than this
             times the residual of a symmetric Gaussian bump (not a fold caustic).
+        max_position_sigma: reject a point whose position along the normal is uncertain
+            by more than this (px, one standard error from its profile fit): faint stretches
+            (a far bounce under a wide PSF) give points scattered by 0.5-1 px that add
+            little to a fit but noise to the ridge.
 
     Returns:
         A ``Ridges`` (possibly empty).
@@ -525,32 +704,24 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
         return empty
     rc = rc.reshape(-1, 2)
     r, c = rc[:, 1].astype(np.intp), rc[:, 0].astype(np.intp)
-    sc = which[r, c]
-    grads = [np.empty(len(r)) for _ in range(5)]
-    for i in range(len(scales)):
-        sel = sc == i
-        if sel.any():
-            vals = _sparse_hessian(blurred[i], r[sel], c[sel])
-            for g, v in zip(grads, vals):
-                g[sel] = v
-    gx, gy, gxx, gxy, gyy = grads
-    half = (gxx - gyy) / 2
-    root = np.hypot(half, gxy)
-    lam_min = (gxx + gyy) / 2 - root
-    lam_max = (gxx + gyy) / 2 + root
-    # eigenvector of lam_min: (gxy, lam_min - gxx) or (lam_min - gyy, gxy), the better one
-    v1 = np.stack([gxy, lam_min - gxx], 1)
-    v2 = np.stack([lam_min - gyy, gxy], 1)
-    v = np.where((np.abs(gxx - lam_min) > np.abs(gyy - lam_min))[:, None], v2, v1)
-    nrm = np.linalg.norm(v, axis=1)
-    v = np.where(nrm[:, None] > 0, v / np.maximum(nrm, 1e-30)[:, None], [1.0, 0.0])
-    t = -(gx * v[:, 0] + gy * v[:, 1]) / np.where(lam_min < 0, lam_min, -1e-30)
-    keep = (lam_min < 0) & (np.abs(t * v[:, 0]) <= 0.5) & (np.abs(t * v[:, 1]) <= 0.5)
-    keep &= lam_max / np.where(lam_min < 0, lam_min, -1) < blob_ratio
+    # each candidate takes the strongest scale at which it is a ridge pixel (Steger test),
+    # not simply its strongest scale: where two folds lie a few px apart (a narrow wedge,
+    # near a cusp) the coarse scale sees one merged ridge between them and its Steger test
+    # fails on both folds, while a finer scale resolves them
+    best = np.full(len(r), -np.inf)
+    sc = np.zeros(len(r), np.intp)
+    v, t = np.zeros((len(r), 2)), np.zeros(len(r))
+    for i, s in enumerate(scales):
+        lam_i, v_i, t_i, ok_i = _steger(blurred[i], r, c, blob_ratio)
+        st = np.where(ok_i, -lam_i * s ** 1.5, -np.inf)  # the scale-normalised strength
+        up = st > best
+        best[up], sc[up], v[up], t[up] = st[up], i, v_i[up], t_i[up]
+    # the SNR at the scale taken (as in _best_scale: s^1.5 times the strength in noise units)
+    snr = best * np.asarray(scales)[sc] ** 1.5 / (_NOISE_GAIN * noise)
+    keep = snr > low
     if not keep.any():
         return empty
-    r, c, v, t, sc = r[keep], c[keep], v[keep], t[keep], sc[keep]
-    snr = best_snr[r, c].astype(np.float64)
+    r, c, v, t, sc, snr = r[keep], c[keep], v[keep], t[keep], sc[keep], snr[keep]
     # relative floors on the thresholds (compression flattens the noise estimate)
     if rel_low > 0 or rel_high > 0:
         top = float(np.percentile(snr, rel_percentile))
@@ -587,14 +758,23 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
     p = np.stack([c + t * v[:, 0], r + t * v[:, 1]], 1).astype(np.float64)
     scale = np.asarray(scales)[sc]
     pos, normal, sigma, ok = _fit_profiles(roi, p, v, scale, line, correct_bias,
-                                           symmetric_ratio, min_points)
-    # drop failed fits, then polylines that became too short
+                                           symmetric_ratio, noise, max_position_sigma,
+                                           min_points)
+    # drop failed fits; split polylines where dropped points leave a jump, join pieces whose
+    # ends meet; then drop polylines that are too short
     sel = np.flatnonzero(ok)
+    if len(sel) == 0:
+        return empty
     lab = line[sel]
-    count = np.bincount(lab, minlength=len(lens))
+    jump = np.hypot(*np.diff(pos[sel], axis=0).T) > JOIN_GAP
+    lab = np.r_[0, np.cumsum((lab[1:] != lab[:-1]) | jump)]
+    order, lab = _join(pos[sel], lab)
+    sel = sel[order]
+    n_lines = int(lab[-1]) + 1
+    count = np.bincount(lab, minlength=n_lines)
     same = lab[1:] == lab[:-1]
     seg = np.hypot(*np.diff(pos[sel], axis=0).T)
-    length = np.bincount(lab[1:][same], weights=seg[same], minlength=len(lens))
+    length = np.bincount(lab[1:][same], weights=seg[same], minlength=n_lines)
     start = np.cumsum(count) - count
     near = (count >= min_points) & (np.abs(length - min_length) <= 1e-9 * max(min_length, 1.0))
     for k in np.flatnonzero(near):  # at the threshold: the sum as _arc_length does it
