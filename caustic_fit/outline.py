@@ -18,7 +18,11 @@ curve; its image is (close to) an ellipse. ``find_outline`` finds it robustly:
    least-squares ellipse. The best ellipse is refitted to its inliers, removed, and the
    search repeated.
 3. Choice among the candidates, without mistaking the rim for the plane: the rim is the
-   largest well-covered ellipse; the plane's outline is the smallest candidate of the same
+   largest well-covered ellipse that has the band's other edge, a candidate of the same
+   centre and shape 85-99% of its size (``_band_edges``; without one, the largest
+   well-covered ellipse: the cup's shadow on the table is larger than the rim, and was
+   taken for it in an oblique render and in the POV-Ray ring); the plane's outline is the
+   smallest candidate of the same
    shape (axis ratio within 0.08) whose centre is displaced from the rim's only along the
    rim's minor axis and by at most 0.03 a + 2.5 a sin(tilt) (the image of the same wall
    curve lower down; sin(tilt) = sqrt(1 - (b/a)^2) for a circular cavity, so a top-down
@@ -28,7 +32,17 @@ curve; its image is (close to) an ellipse. ``find_outline`` finds it robustly:
    a few px, a parabola through it, and a least-squares ellipse with outlier rejection.
 
 ``plane_map`` turns the outline and the cavity spec into ``PlaneMap``: an affine map (a
-top-down or distant view) or, with a calibrated camera, the plane's homography.
+top-down or distant view). With a calibrated camera, ``plane_homography`` gives the
+plane's homography from the outline of a circular cavity (``circle_poses``: the closed-form
+pose of a circle from its image conic, the two-fold ambiguity resolved with the rim that
+``find_outlines`` returns).
+
+Accuracy on renders: on an exactly antialiased disc ``refine`` is within 0.05 px. The
+renders' floor edge is not antialiased like a camera's (floor pixels by the wall miss the
+rim's share of their light, rim pixels are shaded at their centre), which moves the edge
+by F / (6 (F - rim)) px toward the darker side (F the floor's radiance there): up to
+0.34 px in the centre and 0.18% in the axes over the round-trip scenes; with the edge
+antialiased in the renderer, 0.13 px and 0.16%.
 
 Angles of image ellipses follow OpenCV: ``angle_deg`` is the direction of the major axis
 ``a``, measured from +u toward +v. Failure: ``RunError`` when no outline is found (exit
@@ -337,12 +351,34 @@ def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_cove
     return out
 
 
+def _band_edges(outer, inner):
+    """Whether two ellipses are the outer and inner edges of a rim band: nearly the same
+    centre (within 3% of the major axis), shape (axis ratios within 0.05) and angle, the
+    inner 85-99% of the outer's size (a rim a few percent of the radius wide)."""
+    if inner is outer:
+        return False
+    a, b = outer.axes
+    size = math.sqrt(inner.axes[0] * inner.axes[1] / (a * b))
+    off = math.hypot(inner.center[0] - outer.center[0], inner.center[1] - outer.center[1])
+    turn = abs((inner.angle_deg - outer.angle_deg + 90) % 180 - 90)
+    return (0.85 <= size < 0.99 and off <= 0.03 * a
+            and abs(inner.axes[1] / inner.axes[0] - b / a) <= 0.05
+            and (turn <= 10 or b / a > 0.95))
+
+
 def choose_plane(cands, cavity_aspect=1.0):
-    """The plane's outline among RANSAC candidates (module docstring, step 3)."""
+    """The plane's outline and the rim among RANSAC candidates (module docstring, step 3).
+
+    Returns:
+        (plane, rim) ``ImageEllipse``s, the same one when no smaller candidate fits (a
+        top-down view); (None, None) without candidates.
+    """
     if not cands:
-        return None
+        return None, None
     good = [(e, c) for e, c in cands if c >= 0.5] or cands
-    rim = max(good, key=lambda ec: ec[0].axes[0] * ec[0].axes[1])[0]
+    area = lambda e: e.axes[0] * e.axes[1]  # noqa: E731
+    banded = [e for e, _ in good if any(_band_edges(e, f) for f, c in cands if c >= 0.3)]
+    rim = max(banded or [e for e, _ in good], key=area)
     a, b = rim.axes
     sin_tilt = math.sqrt(max(0.0, 1 - min(1.0, (b / a) / cavity_aspect) ** 2))
     t = math.radians(rim.angle_deg + 90)  # the rim's minor-axis direction
@@ -361,7 +397,7 @@ def choose_plane(cands, cavity_aspect=1.0):
             continue  # displaced, but not along the minor axis: no image of the same curve
         if e.axes[0] * e.axes[1] < pick.axes[0] * pick.axes[1]:
             pick = e
-    return pick
+    return pick, rim
 
 
 def _blurred_profiles(lum, q, sigma, block_px=48.0):
@@ -448,7 +484,12 @@ def refine(lum, ell, half_px=None, n=720):
 
 
 def find_outline(lum, cavity_aspect=1.0, rng=None, rounds=8):
-    """Find the caustic plane's outline in a luminance image (module docstring).
+    """Find the caustic plane's outline in a luminance image (``find_outlines``' first)."""
+    return find_outlines(lum, cavity_aspect, rng, rounds)[0]
+
+
+def find_outlines(lum, cavity_aspect=1.0, rng=None, rounds=8):
+    """Find the caustic plane's outline, and the rim, in a luminance image (module docstring).
 
     Arguments:
         lum: (H, W) float32 linear luminance.
@@ -458,7 +499,10 @@ def find_outline(lum, cavity_aspect=1.0, rng=None, rounds=8):
             (the coffee photo's liquid surface), so 5 rounds are too few.
 
     Returns:
-        ``ImageEllipse`` in pixels of ``lum``.
+        (plane, rim): ``ImageEllipse``s in pixels of ``lum``; the plane's outline refined
+        to subpixel accuracy, the rim as RANSAC found it on the reduced copy (good to a
+        pixel or two: enough to choose between ``circle_poses``), None when the plane's
+        outline is the rim band's inner edge itself (a top-down view).
 
     Raises:
         RunError: no ellipse with enough edge support (no cup in the photo).
@@ -467,14 +511,17 @@ def find_outline(lum, cavity_aspect=1.0, rng=None, rounds=8):
     f = min(1.0, WORK_PX / max(H, W))
     small = cv2.resize(lum, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1 else lum
     cands = ransac_candidates(small, rng=rng, rounds=rounds)
-    pick = choose_plane(cands, cavity_aspect)
+    pick, rim = choose_plane(cands, cavity_aspect)
     if pick is None:
         raise RunError("no outline of a cup floor or liquid surface found (no ellipse has "
                        "edges along 30% of its length); give it with --outline cx,cy,a,b,angle")
     if f < 1:
-        pick = ImageEllipse.make(((pick.center[0] + 0.5) / f - 0.5, (pick.center[1] + 0.5) / f - 0.5),
-                                 (pick.axes[0] / f, pick.axes[1] / f), pick.angle_deg)
-    return refine(lum, refine(lum, pick, half_px=max(3.0, 2.5 / f)))
+        full = lambda e: ImageEllipse.make(  # noqa: E731
+            ((e.center[0] + 0.5) / f - 0.5, (e.center[1] + 0.5) / f - 0.5),
+            (e.axes[0] / f, e.axes[1] / f), e.angle_deg)
+        pick, rim = full(pick), full(rim)
+    plane = refine(lum, refine(lum, pick, half_px=max(3.0, 2.5 / f)))
+    return plane, (None if rim == pick else rim)
 
 
 # ---------------------------------------------------------------------------------------
@@ -558,3 +605,117 @@ def plane_map(ellipse, wall):
     H = np.eye(3)
     H[:2, :2], H[:2, 2] = L, t
     return PlaneMap(H, "affine")
+
+
+# ---------------------------------------------------------------------------------------
+# Oblique views: the plane's pose from its outline and the camera's intrinsics
+# ---------------------------------------------------------------------------------------
+
+
+def conic_matrix(ellipse):
+    """(3, 3) symmetric matrix C of an image ellipse: (u, v, 1) C (u, v, 1)^T = 0 on it."""
+    t = math.radians(ellipse.angle_deg)
+    c, s = math.cos(t), math.sin(t)
+    u0, v0 = ellipse.center
+    a, b = ellipse.axes
+    # pixel -> coordinates along the ellipse's major and minor axes
+    T = np.array([[c, s, -(u0 * c + v0 * s)], [-s, c, u0 * s - v0 * c], [0.0, 0.0, 1.0]])
+    return T.T @ np.diag([1 / a ** 2, 1 / b ** 2, -1.0]) @ T
+
+
+def circle_poses(ellipse, K, radius):
+    """The two poses of a circle of known radius whose image is ``ellipse`` (closed form).
+
+    The rays through the image ellipse form a cone, ``X^T Kt C K X = 0`` in camera
+    coordinates. In the eigenbasis of that matrix (eigenvalues l1 >= l2 > 0 > l3) the
+    planes that cut the cone in circles have the normals (+-sin w, 0, cos w) with
+    sin^2 w = (l1 - l2) / (l1 - l3): two solutions, the classic two-fold ambiguity of a
+    circle's pose (mirror images about the cone's axis, the same image). The radius gives
+    the distance.
+
+    Arguments:
+        ellipse: the circle's ``ImageEllipse`` in an undistorted image. K: (3, 3)
+            intrinsics. radius: the circle's radius (length unit of the result).
+
+    Returns:
+        list of two (n, t): the unit normal of the plane pointing toward the camera and
+        the circle's centre, both (3,) in camera coordinates (x right, y down, z forward).
+    """
+    Cn = K.T @ conic_matrix(ellipse) @ K
+    lam, Q = np.linalg.eigh(Cn)
+    if np.sum(lam > 0) == 1:  # the sign of a conic's matrix is arbitrary: two positive
+        lam, Q = -lam[::-1], Q[:, ::-1]
+    l3, l2, l1 = lam  # ascending from eigh: l3 < 0 < l2 <= l1
+    e1, e2, e3 = Q[:, 2], Q[:, 1], Q[:, 0]
+    if e3[2] < 0:  # the cone's axis into the scene
+        e3 = -e3
+    sw, cw = math.sqrt((l1 - l2) / (l1 - l3)), math.sqrt((l2 - l3) / (l1 - l3))
+    out = []
+    for sgn in (1.0, -1.0):
+        # rotated basis: z' the plane's normal (away from the camera), x' in the plane
+        zp = sgn * sw * e1 + cw * e3
+        xp = cw * e1 - sgn * sw * e3
+        # the cone in (x', y, z'): l2 (x'^2 + y^2) + 2 B x' z' + G z'^2 = 0 on z' = d
+        B = sgn * (l1 - l3) * sw * cw
+        G = l1 * sw ** 2 + l3 * cw ** 2
+        d = radius * l2 / math.sqrt(B * B - G * l2)
+        centre = (-B * d / l2) * xp + d * zp
+        out.append((-zp, centre))
+    return out
+
+
+def _pose_homography(K, up, centre, origin):
+    """H = K [r1 r2 t] of a plane pose: r1 the camera's x axis projected onto the plane
+    (cavity x parallel to the image rows, +u), r2 = up x r1 (cavity y), t the cavity
+    origin (``origin``, (2,) in the cavity frame, offset from the footprint's centre)."""
+    r1 = np.array([1.0, 0.0, 0.0]) - up[0] * up
+    r1 /= np.linalg.norm(r1)
+    r2 = np.cross(up, r1)
+    H = K @ np.column_stack([r1, r2, centre - origin[0] * r1 - origin[1] * r2])
+    return H / H[2, 2]
+
+
+def _vertical_px(K, up, centre, length):
+    """Image direction (2,) of the plane's up normal at ``centre`` (a unit vector)."""
+    p = K @ np.stack([centre, centre + length * up], 1)
+    w = p[:2, 1] / p[2, 1] - p[:2, 0] / p[2, 0]
+    return w / max(np.linalg.norm(w), 1e-300)
+
+
+def plane_homography(ellipse, wall, K, rim=None):
+    """The plane's homography from its outline, a calibrated camera and a circular wall.
+
+    The plane's pose comes from ``circle_poses``; of its two solutions the one is taken
+    whose up normal, seen in the image at the outline's centre, points from the plane's
+    outline toward the rim's (the rim lies higher on the same wall, so its image is
+    displaced that way), or, without a rim or with one displaced by less than 0.2 px,
+    the one whose up normal points up in the image (-v: an upright camera looking down
+    at the cup). The cavity frame has its x axis along the image rows (+u) and y up the
+    picture, as for a top-down view; for a circle the outline cannot tell its rotation.
+
+    Arguments:
+        ellipse: the plane's outline (``ImageEllipse``) in the undistorted image.
+        wall: the cavity (a ``Circle``: its radius sets the scale). K: (3, 3) intrinsics
+            of the undistorted image. rim: the rim's ``ImageEllipse`` or None.
+
+    Returns:
+        ``PlaneMap`` of kind "homography".
+
+    Raises:
+        InputError: the wall is not a circle (an elliptical footprint's pose is not fixed
+            by one outline: a one-parameter family of poses gives the same image).
+    """
+    if type(wall).__name__ != "Circle":
+        raise InputError("an oblique view with --camera needs a circular cavity (one outline "
+                         "does not fix the pose of an elliptical footprint)")
+    R = float(wall.mean_radius())
+    poses = circle_poses(ellipse, np.asarray(K, float), R)
+    ws = [_vertical_px(K, up, c, 0.1 * R) for up, c in poses]
+    d = None if rim is None else np.subtract(rim.center, ellipse.center)
+    if d is not None and np.linalg.norm(d) > 0.2:
+        k = int(np.argmax([w @ d for w in ws]))
+    else:
+        k = int(np.argmin([w[1] for w in ws]))
+    up, c = poses[k]
+    origin = -np.asarray(wall.pose.center, float)
+    return PlaneMap(_pose_homography(np.asarray(K, float), up, c, origin), "homography")

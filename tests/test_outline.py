@@ -88,3 +88,24 @@ def test_refine_profiles_match_the_whole_image_blur():
                         q[..., 1].astype(np.float32), cv2.INTER_CUBIC,
                         borderMode=cv2.BORDER_REFLECT)
         np.testing.assert_allclose(outline._blurred_profiles(img, q, 0.7), ref, atol=1e-6)
+
+
+def test_refine_is_unbiased_on_an_antialiased_disc():
+    """On a closed-form image (a disc's exact pixel coverage, 8 x 8 subsamples, blurred by
+    a 1.5 px PSF) the refined outline is within 0.05 px of the circle from a start 1 px off
+    (measured: axes 0.023 and 0.034 px, centre < 0.03 px): ``refine`` is unbiased. The
+    round-trip renders' larger errors (up to 0.34 px, 0.18%) come from the renderer's
+    floor edge: floor pixels by the wall get the floor's light from the bilinear splat but
+    not the rim's share, rim pixels are shaded at their centre only; that dark line of
+    weight F/6 px moves the edge by F / (6 (F - rim)) px toward the darker side."""
+    import cv2
+
+    n, s, (cx, cy, R) = 400, 8, (200.3, 199.6, 170.0)
+    g = (np.arange(n * s) + 0.5) / s - 0.5
+    inside = ((g[None, :] - cx) ** 2 + (g[:, None] - cy) ** 2 < R * R).astype(np.float32)
+    cover = inside.reshape(n, s, n, s).mean((1, 3))
+    img = cv2.GaussianBlur(0.05 + 0.95 * cover, (0, 0), 1.5)
+    start = outline.ImageEllipse.make((cx + 0.8, cy - 0.6), (R + 1.0, R - 0.5), 0)
+    e = outline.refine(img, outline.refine(img, start, half_px=3.0))
+    assert np.hypot(e.center[0] - cx, e.center[1] - cy) < 0.05
+    assert np.all(np.abs(np.array(e.axes) - R) < 0.05)

@@ -1,0 +1,99 @@
+"""The plane's homography in oblique views (outline.plane_homography) against the
+render's sidecar truth: its camera's ``plane_homography`` and intrinsics."""
+
+import numpy as np
+import pytest
+
+from caustic_fit import outline, render, truth
+from caustic_fit.imageio import to_luminance
+
+
+def oblique_scene(tilt_deg, focal_px=900.0, distance=300.0):
+    return render.parse_scene({
+        "cavity": {"kind": "circle", "radius": 40.0},
+        "source": {"kind": "point", "x": -70.0, "y": -120.0, "height": 170.0},
+        "optics": {"reflectivity": 0.85, "bounces": 2}, "scene": {"wall_height": 40.0},
+        "camera": {"kind": "pinhole", "width": 800, "height": 600, "focal_px": focal_px,
+                   "distance": distance, "tilt_deg": tilt_deg, "target": [0.0, 0.0, 20.0]},
+        "render": {"rays": 4_000_000, "seed": 8}})
+
+
+def disc_points(R, rings=9, n=120):
+    th = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    r = np.linspace(0, R, rings)
+    return (r[:, None, None] * np.stack([np.cos(th), np.sin(th)], -1)[None]).reshape(-1, 2)
+
+
+def ellipse(doc):
+    return outline.ImageEllipse.make(doc["center_px"], doc["semi_axes_px"], doc["angle_deg"])
+
+
+def errors(pmap, H_true, R):
+    """Max pixel error of cavity points over the plane's disc, and max plane error / R."""
+    xy = disc_points(R)
+    px = outline.PlaneMap(np.asarray(H_true), "truth").to_image(xy)
+    return (np.abs(pmap.to_image(xy) - px).max(),
+            np.abs(pmap.to_plane(px) - xy).max() / R)
+
+
+@pytest.mark.parametrize("tilt", [20.0, 32.0, 40.0])
+def test_homography_from_the_true_outline(tilt):
+    """From the exact image ellipses (the sidecar's fits to the projected footprint) the
+    closed form must reproduce the true homography; the tolerance (0.01 px, 1e-5 R) is the
+    float32 precision of those fits, far below any outline's error. The other pose of the
+    two-fold ambiguity is off by many pixels, so the choice is tested too: with the rim,
+    and without it (an upright camera looking down)."""
+    scene = oblique_scene(tilt)
+    cam = truth.camera_dict(scene)
+    K, H = np.array(cam["K"]), cam["plane_homography"]
+    plane = ellipse(truth.outline(scene, 0.0)["ellipse"])
+    rim = ellipse(truth.outline(scene, scene.wall_height)["ellipse"])
+    for r in (rim, None):
+        px, rel = errors(outline.plane_homography(plane, scene.wall, K, r), H, 40.0)
+        assert px < 0.01 and rel < 1e-5
+    both = [outline._pose_homography(K, u, c, np.zeros(2))
+            for u, c in outline.circle_poses(plane, K, 40.0)]
+    assert max(errors(outline.PlaneMap(h, "homography"), H, 40.0)[0] for h in both) > 5.0
+
+
+def test_circle_poses_contain_the_true_pose():
+    """One of the two closed-form poses is the camera's: the plane's up normal and the
+    circle's centre in camera coordinates, against the sidecar's rvec and tvec."""
+    import cv2
+
+    scene = oblique_scene(32.0)
+    cam = truth.camera_dict(scene)
+    Rwc = cv2.Rodrigues(np.array(cam["rvec"]))[0]
+    plane = ellipse(truth.outline(scene, 0.0)["ellipse"])
+    poses = outline.circle_poses(plane, np.array(cam["K"]), 40.0)
+    best = min(np.abs(u - Rwc[:, 2]).max() + np.abs(c - cam["tvec"]).max() / 300
+               for u, c in poses)
+    assert best < 1e-5
+
+
+def test_oblique_render_outline_and_homography():
+    """A small oblique render (tilt 32 deg, 4e6 rays): the floor's outline is found (not
+    the rim, nor the cup's shadow on the table, a larger ellipse the rim rule once took),
+    and the homography from it maps the plane within 1 px and 1% of R of the truth.
+    Measured: 0.60 px, 0.62% of R, from an outline centre 0.44 px off (the renders'
+    aliased floor edge, see test_outline); exact ellipses give 1e-5 px (test above)."""
+    scene = oblique_scene(32.0)
+    res = render.render(scene)
+    lum = to_luminance(res.image, gamma=scene.sensor["gamma"])
+    doc = truth.sidecar(scene, res)
+    plane, rim = outline.find_outlines(lum)
+    t = ellipse(doc["outline"]["plane"]["ellipse"])
+    assert np.hypot(*np.subtract(plane.center, t.center)) < 1.0
+    assert rim is not None
+    pmap = outline.plane_homography(plane, scene.wall, np.array(doc["camera"]["K"]), rim)
+    px, rel = errors(pmap, doc["camera"]["plane_homography"], 40.0)
+    print(plane, t, px, rel)
+    assert px < 1.0 and rel < 0.01
+
+
+def test_plane_homography_refuses_a_non_circular_wall():
+    from caustic_fit.io import InputError, wall_from_spec
+
+    e = outline.ImageEllipse.make((400, 300), (120, 100), 0)
+    with pytest.raises(InputError, match="circular"):
+        outline.plane_homography(e, wall_from_spec("ellipse:a=40,b=30"), np.eye(3))
