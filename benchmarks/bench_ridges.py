@@ -1,15 +1,25 @@
-"""Benchmark: a photo from file to ridge points (read, outline, ridges), 12 MP and 800 px.
+"""Benchmark: a photo from file to ridge points (read, outline, ridges), 12 MP and 800 px;
+then the ridge points' accuracy on the renders of tests/test_ridges.py (issue 4).
 
 Renders two top-down scenes once into a temporary folder (PNG, 8-bit): 4000 x 3000 px and
 800 x 800 px. Then times ``caustic-fit ridges``' work in-process, twice each: decode +
 linear luminance, outline search and refinement, Hessian ridges and profile fits. Prints
 each stage and the total; the targets on the 2-core machine are <= 1.5 s for 12 MP and
 well under 1 s for 800 x 800 px (the whole estimate-source pipeline must fit in 3 s).
+
+Accuracy: the 400 x 400 px test scene (circle, lamp inside, two bounces, noise about 1%)
+at PSF sigma 0.8, 1.2 and 2 px, with and without the bias correction, against the true
+caustics of the render's sidecar (tests/synthetic/ridges_roundtrip.py). Targets: median
+<= 0.2 px and 90th percentile <= 0.5 px (points > 5 px from cusps and crossings), >= 80%
+of all points within 3 px, the first bounce covered along >= 70% of its length.
 """
 
+import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the tests' helpers
 
 from caustic_fit import imageio, outline, render, ridges
 
@@ -51,5 +61,27 @@ def main():
                       f"(target {target})")
 
 
+
+def accuracy():
+    from caustic_fit.outline import ImageEllipse
+    from tests.synthetic.ridges_roundtrip import evaluate, summary
+    from tests.test_ridges import scene_render
+
+    for psf in (0.8, 1.2, 2.0):
+        lum, doc = scene_render(psf)
+        t = doc["outline"]["plane"]["ellipse"]
+        e = ImageEllipse.make(t["center_px"], t["semi_axes_px"], t["angle_deg"])
+        band = ridges.wall_band_px(e)
+        mask = e.mask(lum.shape, band)
+        for cb in (True, False):
+            s = summary(evaluate(ridges.extract_ridges(lum, mask, correct_bias=cb).points,
+                                 doc, band))
+            print(f"PSF {psf} px, bias correction {'on ' if cb else 'off'}: {s['n']} points, "
+                  f"median {s['median']:.3f} px, p90 {s['p90']:.3f} px ({s['n_clean']} clean), "
+                  f"within 3 px {100 * s['within3']:.1f}%, first-bounce coverage "
+                  f"{100 * s['coverage']:.1f}%")
+
+
 if __name__ == "__main__":
     main()
+    accuracy()

@@ -13,7 +13,10 @@ Pipeline (``extract_ridges``), on a linear-luminance float32 image:
    that maximum lies inside it (|t n_x|, |t n_y| <= 0.5). This is the non-maximum
    suppression, and it rejects step edges by construction (a step has no maximum across
    it). Blobs (specular glints, both eigenvalues negative and alike) are rejected with
-   lambda_max / lambda_min > ``blob_ratio``.
+   lambda_max / lambda_min > ``blob_ratio``. Each candidate pixel takes the strongest
+   scale at which it passes this test, not simply its strongest scale: where two folds
+   lie a few px apart (a narrow wedge, the branches near a cusp) the coarse scale sees
+   one merged ridge between them, a finer one resolves them.
 3. Hysteresis (ridge pixels above the low SNR, in components that reach the high SNR) and
    linking into polylines (an 8-connected walk along each component's contour); short
    polylines (glints, noise) are dropped. On real photos the second-difference noise
@@ -30,7 +33,14 @@ Pipeline (``extract_ridges``), on a linear-luminance float32 image:
    parabolic cylinder function), on both sides, keeping the better side: that is the lit
    side, where the blurred profile stays bright beyond the maximum. sigma is fitted per
    point and replaced by the median along each polyline (a stable width), then x0 is
-   refitted per point with that sigma. With ``correct_bias=True`` (the default) the
+   refitted per point with that sigma. The fits look for the maximum where a fold puts
+   it: a fold's Steger point at scale s leads the image's maximum by
+   0.765 (sqrt(s^2 + sigma^2) - sigma) toward the lit side. Rejected: points where a
+   symmetric bump fits better (``symmetric_ratio``) and points whose position is
+   uncertain by more than ``max_position_sigma`` (the faint streaks beyond cusps, a far
+   bounce under a wide PSF).
+   Polylines are split where dropped points leave a jump and joined where their ends
+   meet (``_join``) before the length test. With ``correct_bias=True`` (the default) the
    reported point is the fitted caustic position x0: the fit receives unbiased points and
    needs no offset model. With ``correct_bias=False`` it is the maximum of the fitted
    profile (x0 + 0.765 sigma toward the lit side), what an uncorrected extractor reports.
@@ -54,9 +64,6 @@ _CHUNK = 64  # points per block of the profile fits (BLAS stays single-threaded)
 REL_LOW, REL_HIGH, REL_PERCENTILE = 0.02, 0.1, 99.0  # relative threshold floors (extract_ridges)
 _WHITE_MEDIAN = 1.0  # median Hessian SNR (best scale) of pure white noise
 MIN_LENGTH = 15.0  # px: shortest polyline kept
-# fold consistency along a polyline (_fold_consistent): window (points), mean evidence
-# (noise^2 per point), its per-point clip, lit-side agreement, width factor
-FOLD_WINDOW, FOLD_EVIDENCE, FOLD_CLIP, FOLD_SIDE, FOLD_SCALE = 9, 1.5, 10.0, 0.7, 1.4
 JOIN_GAP = 4.0  # px: polyline ends this close (and facing) are joined; longer jumps split
 MAX_POSITION_SIGMA = 0.4  # px: the least precise point kept (extract_ridges)
 # the spread of ridge points about the true caustic over the standard error of the profile
@@ -375,62 +382,6 @@ def _steger_lead(scale, sigma):
     return PEAK_OFFSET * (np.sqrt(scale * scale + sigma * sigma) - sigma)
 
 
-def _run_mean(x, lab, half):
-    """Mean of x over a window of +-half neighbours inside each run of equal ``lab``
-    (x, lab (M,), runs consecutive; the window is cut at a run's ends)."""
-    m = len(x)
-    i = np.arange(m)
-    start = np.r_[0, np.flatnonzero(lab[1:] != lab[:-1]) + 1]
-    size = np.diff(np.r_[start, m])
-    first = np.repeat(start, size)
-    lo, hi = np.maximum(i - half, first), np.minimum(i + half + 1, first + np.repeat(size, size))
-    csum = np.r_[0.0, np.cumsum(x)]
-    return (csum[hi] - csum[lo]) / (hi - lo)
-
-
-def _fold_consistent(p, lit, line, ok, sigma, evidence, half=FOLD_WINDOW // 2):
-    """Which points look like a stretch of one fold caustic (module docstring, step 4).
-
-    Over a window of neighbours along the polyline (only points with ``ok``): (a) the fold
-    fits better than a symmetric bump by at least FOLD_EVIDENCE noise^2 per point on
-    average (per-point evidence clipped to +-FOLD_CLIP, so one bright point cannot carry
-    its neighbours); (b) the lit side stays on one side of the curve (mean sign of
-    tangent x lit normal at least FOLD_SIDE in size); (c) the fitted width is the image's
-    PSF width within a factor FOLD_SCALE (geometric mean over the window; the image's
-    width is the median over the points that pass (a) and (b)). Beyond a cusp, on a
-    glint's flank and where two folds merge into one ridge these fail: the profile there
-    is symmetric, its lit side random and its width too large.
-
-    Arguments:
-        p: (N, 2) points in polyline order. lit: (N, 2) unit normals to the lit side.
-        line: (N,) polyline of each point (runs). ok: (N,) bool, the points considered.
-        sigma: (N,) fitted width per point, px. evidence: (N,) (rss of the symmetric bump
-            - rss of the fold) / noise^2.
-
-    Returns:
-        (N,) bool, False where ``ok`` is False.
-    """
-    idx = np.flatnonzero(ok)
-    out = np.zeros(len(p), bool)
-    if len(idx) == 0:
-        return out
-    lab = line[idx]
-    ev = _run_mean(np.clip(np.nan_to_num(evidence[idx], posinf=FOLD_CLIP), -FOLD_CLIP,
-                           FOLD_CLIP), lab, half)
-    # tangent from the neighbours inside the run (one-sided at its ends)
-    j = np.arange(len(idx))
-    prev = np.where(np.r_[False, lab[1:] == lab[:-1]], j - 1, j)
-    nxt = np.where(np.r_[lab[1:] == lab[:-1], False], j + 1, j)
-    tg = p[idx[nxt]] - p[idx[prev]]
-    sign = np.sign(tg[:, 0] * lit[idx, 1] - tg[:, 1] * lit[idx, 0])
-    good = (ev >= FOLD_EVIDENCE) & (np.abs(_run_mean(sign, lab, half)) >= FOLD_SIDE)
-    if good.any():
-        logw = np.log(sigma[idx] / np.median(sigma[idx[good]]))
-        good &= np.abs(_run_mean(logw, lab, half)) <= np.log(FOLD_SCALE)
-    out[idx] = good
-    return out
-
-
 def _fit_profiles(image, p, n, scale, line, correct_bias, symmetric_ratio, noise,
                   max_position_sigma=np.inf, min_points=1):
     """Lit side, sigma and caustic position along the normal (module docstring, step 4).
@@ -445,7 +396,7 @@ def _fit_profiles(image, p, n, scale, line, correct_bias, symmetric_ratio, noise
             there, per side and sigma.
         line: (N,) int, the polyline of each point (0 ... L - 1).
         correct_bias, symmetric_ratio: as in ``extract_ridges``.
-        noise: the image's noise std (the fold evidence is in units of its square).
+        noise: the image's noise std.
         max_position_sigma: as in ``extract_ridges``.
         min_points: points of polylines left with fewer good fits are not refitted (they
             come back not ok: the polyline is dropped in any case).
@@ -515,8 +466,6 @@ def _fit_profiles(image, p, n, scale, line, correct_bias, symmetric_ratio, noise
     # a fold is one-sided: where a symmetric bump fits clearly better (the streak beyond a
     # cusp, a glint's flank, a thin bright line that is no caustic) the point is rejected
     ok &= rss0 <= symmetric_ratio * rss_g
-    gain = np.subtract(rss_g, rss0, out=np.zeros(N), where=ok)  # no inf - inf
-    ok &= _fold_consistent(p, n * side[:, None], line, ok, sigma, gain / noise ** 2)
     # one width per polyline: the median is stable where single fits are noisy
     sig_line = sigma.copy()
     L = int(line.max()) + 1 if N else 0
