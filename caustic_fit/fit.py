@@ -37,6 +37,7 @@ import optimistix as optx
 from caustic_fit.caustic import caustics, theta_grid
 from caustic_fit.cavity import Circle
 from caustic_fit.numerics import dot, perp, safe_div, safe_sqrt
+from caustic_fit.persistent import persistent
 from caustic_fit.source import Source
 
 # Frame flags (shift x, shift y, rotation, log scale): 1 free, 0 held.
@@ -200,7 +201,7 @@ def _noise(params, problem):
     return jnp.sqrt(jnp.sum(r**2) / jnp.sum(problem.weight))
 
 
-@eqx.filter_jit
+@persistent
 def _start_costs(starts, problem):
     return jax.vmap(lambda y: jnp.sum(residuals(y, problem) ** 2))(starts)
 
@@ -229,6 +230,38 @@ def _sigma(params, problem, rows, points):
     return unravel(jnp.sqrt(jnp.clip(jnp.diag(cov), 0.0))), cov
 
 
+@persistent
+def _source_core(y0, origin, problem, rtol, atol, max_steps):
+    """One LM solve of ``residuals`` from ``y0`` and what the source fit reads at its end,
+    in one compiled function that the loose solves and the polish share; its trace is
+    kept across processes (``caustic_fit.persistent``), so the leaves of the pytrees
+    go out as lists."""
+    leaves = jax.tree_util.tree_leaves
+    value, result, cost, steps = _solve(y0, problem, residuals, rtol, atol, max_steps)
+    sigma, cov = _sigma(value, problem, data_rows, jnp.sum(problem.weight))
+    return {"value": leaves(value), "result": leaves(result), "steps": steps, "cost": cost,
+            "origin_cost": jnp.sum(residuals(origin, problem) ** 2),
+            "noise": _noise(value, problem), "sigma": leaves(sigma), "covariance": cov,
+            "distances": distances(value, problem)[0]}
+
+
+def _source_solve(y0, origin, problem, rtol, atol, max_steps):
+    """``_source_core``, its pytrees rebuilt.
+
+    Returns:
+        dict: "value" (SourceParams), "result" (optx.RESULTS), "steps", "cost" (at the
+        end), "origin_cost" (at ``origin``, the grid start), "noise" (``_noise`` at the
+        end), "sigma" (SourceParams) and "covariance" (``_sigma`` of the data rows),
+        "distances" (P,) at the end.
+    """
+    out = _source_core(y0, origin, problem, rtol, atol, max_steps)
+    unflatten, like = jax.tree_util.tree_unflatten, jax.tree_util.tree_structure
+    for name in ("value", "sigma"):
+        out[name] = unflatten(like(y0), out[name])
+    out["result"] = unflatten(like(optx.RESULTS.successful), out["result"])
+    return out
+
+
 def _verdict(result, final, start_cost, tree):
     """(converged, message) of a solve: the solver's result, a finite end (cost and every
     leaf of ``tree``), and a cost that ended at or below the start's."""
@@ -247,8 +280,8 @@ def start_grid(azimuths=24, inverse_distances=(0.0, 0.4, 0.8, 1.25, 1.7, 2.4, 3.
     a = np.linspace(-np.pi, np.pi, azimuths, endpoint=False)
     aa, qq = np.meshgrid(a, np.asarray(inverse_distances, float), indexing="ij")
     n = aa.size
-    return SourceParams(jnp.asarray(aa.ravel()), jnp.asarray(qq.ravel()), jnp.zeros((n, 2)),
-                        jnp.zeros(n), jnp.zeros(n))
+    # numpy leaves: taking one start is then no jax operation of its own (nor a compile)
+    return SourceParams(aa.ravel(), qq.ravel(), np.zeros((n, 2)), np.zeros(n), np.zeros(n))
 
 
 def _take(tree, i):
@@ -270,13 +303,44 @@ def _distinct(starts, order, keep, angle=np.radians(20), q=0.3):
     return out
 
 
+def _local_grids(starts, picks):
+    """Local grids about the starts ``picks``, batched to the size of ``starts``: per pick,
+    azimuths over one spacing of the grid's and inverse distances between the midpoints
+    to the neighbouring grid values."""
+    a = np.asarray(starts.from_angle, float)
+    q = np.asarray(starts.inverse_distance, float)
+    qs = np.unique(q)
+    da = 2 * np.pi / max(len(np.unique(a.round(12))), 1)
+    n, per = len(a), len(a) // len(picks)
+    na = max(2, int(round(np.sqrt(2 * per))))
+    nq = max(1, per // na)
+    out_a, out_q = [], []
+    for i in picks:
+        j = int(np.searchsorted(qs, q[i]))
+        lo = (qs[j - 1] + q[i]) / 2 if j > 0 else q[i] - (qs[min(j + 1, len(qs) - 1)] - q[i]) / 2
+        hi = (qs[j + 1] + q[i]) / 2 if j + 1 < len(qs) else q[i] + (q[i] - lo)
+        aa, qq = np.meshgrid(a[i] + da * (np.arange(na) + 0.5 - na / 2) / na,
+                             np.linspace(lo, hi, nq + 2)[1:-1] if nq > 1 else [q[i]],
+                             indexing="ij")
+        out_a.append(aa.ravel())
+        out_q.append(qq.ravel())
+    fa, fq = np.concatenate(out_a), np.concatenate(out_q)
+    fill = n - len(fa)  # the rest of the batch: the picks themselves again
+    fa = np.concatenate([fa, np.resize(a[picks], fill)])
+    fq = np.concatenate([fq, np.resize(q[picks], fill)])
+    return SourceParams(fa, fq, np.zeros((n, 2)), np.zeros(n), np.zeros(n))
+
+
 def normalized(params):
-    """The same source with inverse_distance >= 0 and from_angle in (-pi, pi]."""
-    flip = float(params.inverse_distance) < 0
-    a = float(params.from_angle) + (np.pi if flip else 0.0)
-    a = float(np.angle(np.exp(1j * a)))
-    return eqx.tree_at(lambda p: (p.from_angle, p.inverse_distance), params,
-                       (jnp.asarray(a), jnp.abs(params.inverse_distance)))
+    """The same source with from_angle in (-pi, pi].
+
+    inverse_distance is left as fitted, negative too: q < 0 is light converging toward a
+    point, continuous through q = 0 with parallel light from the same azimuth (see
+    ``caustic_fit.source``). Folding it to (from_angle + pi, -q), the same homogeneous
+    point, would reverse the light: a sun fitted at q = -0.001 came out 180 degrees off.
+    """
+    a = float(np.angle(np.exp(1j * float(params.from_angle))))
+    return eqx.tree_at(lambda p: p.from_angle, params, jnp.asarray(a))
 
 
 def make_problem(points, wall, bounces, samples=720, robust_scale=None, coverage_weight=0.05,
@@ -312,7 +376,7 @@ def make_problem(points, wall, bounces, samples=720, robust_scale=None, coverage
 
 def fit_source(points, wall, bounces=1, samples=720, robust_scale=None, coverage_weight=0.05,
                frame_sigma=(0.005, 0.005, 0.005), starts=None, keep=3, score_scale=0.05,
-               score_coverage=1.0, rtol=1e-6, atol=1e-8, max_steps=200):
+               score_coverage=1.0, score_points=256, rtol=1e-6, atol=1e-8, max_steps=200):
     """Estimate the source (and a frame correction) from ridge points.
 
     Arguments:
@@ -325,75 +389,85 @@ def fit_source(points, wall, bounces=1, samples=720, robust_scale=None, coverage
         frame_sigma: prior sigma of the frame correction, as fractions: shift / mean
             radius, rotation (rad), log scale. A circle's rotation is held at 0.
         starts: a batched SourceParams (default ``start_grid()``), scored in one batch
-            with the Cauchy scale ``score_scale`` (fraction of the mean radius) and the
-            coverage weight ``score_coverage``; LM runs from the ``keep`` best that differ
-            from each other.
+            on ``score_points`` of the points (evenly thinned) with the Cauchy scale
+            ``score_scale`` (fraction of the mean radius) and the coverage weight
+            ``score_coverage``; LM runs from the ``keep`` best that differ from each other.
         rtol, atol, max_steps: LM settings (the nearest-point assignment changes in
             jumps, so the last digits come slowly).
 
     Returns:
-        dict with "params" (best SourceParams, inverse_distance >= 0), "sigma"
+        dict with "params" (best SourceParams, see ``normalized``), "sigma"
         (SourceParams of standard deviations; 0 where held), "converged", "message",
         "cost", "start_cost" (both with the final prior weights), "alternatives" (other
         solved starts within 1% of the best cost whose source differs), "steps",
         "noise" (the robust residual scale, length units), "covariance" (in the order of
-        ``ravel_pytree(params)``), "problem". A fit that does
-        not converge is reported with converged False and the solver's message, never
-        raised.
+        ``ravel_pytree(params)``), "distances" ((P,) signed distances of the points to the
+        fitted caustics, length units), "problem". A fit that does not converge is
+        reported with converged False and the solver's message, never raised.
     """
+    points = np.asarray(points, float).reshape(-1, 2)
     problem = make_problem(points, wall, bounces, samples, robust_scale, coverage_weight,
                            frame_sigma)
     starts = start_grid() if starts is None else starts
     # The starts are scored with a wider robust scale and the coverage counted in full (a
     # symmetric chamfer cost): with the fit's own narrow scale every point of a wrong
-    # start saturates the loss and the ranking says little about the basin.
+    # start saturates the loss and the ranking says little about the basin. A few hundred
+    # points rank the basins as well as all of them, at a fraction of the cost.
     radius = float(wall.mean_radius())
-    scoring = eqx.tree_at(lambda p: (p.robust_scale, p.coverage_weight, p.noise), problem,
-                          (jnp.asarray(score_scale * radius), jnp.asarray(float(score_coverage)),
-                           jnp.asarray(0.003 * radius)))
+    few = points[np.linspace(0, len(points) - 1, min(len(points), score_points)).round()
+                 .astype(int)] if len(points) else points
+    scoring = make_problem(few, wall, bounces, samples, score_scale * radius, score_coverage,
+                           frame_sigma, noise=0.003 * radius)
     score = np.asarray(_start_costs(starts, scoring))
+    order = np.argsort(np.where(np.isfinite(score), score, np.inf))
+    # A second round on local grids about twice as many candidates (the same batch size,
+    # so the same compiled scorer): it ranks the basins better than the grid's spacing
+    # lets the first round do, and the LM starts nearer their minima.
+    local = _local_grids(starts, _distinct(starts, order, 2 * keep))
+    score = np.asarray(_start_costs(local, scoring))
+    starts = local
     order = np.argsort(np.where(np.isfinite(score), score, np.inf))
     chosen = _distinct(starts, order, keep)
     # The starts are solved loosely (their basins are told apart long before the last
     # digits), then the best is polished; the tolerances are traced, so one compiled
     # solver serves both.
-    loose = (jnp.asarray(max(rtol, 1e-3)), jnp.asarray(max(atol, 1e-5)))
-    solved = [_solve(_take(starts, i), problem, residuals, *loose, max_steps) for i in chosen]
-    cost = np.array([float(s[2]) if np.isfinite(float(s[2])) else np.inf for s in solved])
+    loose = (jnp.asarray(max(rtol, 1e-3)), jnp.asarray(max(atol, 1e-5)), max_steps)
+    solved = [_source_solve(_take(starts, i), _take(starts, i), problem, *loose)
+              for i in chosen]
+    cost = np.array([float(s["cost"]) if np.isfinite(float(s["cost"])) else np.inf
+                     for s in solved])
     best = int(np.argmin(cost))
-    params, result, _, steps = solved[best]
+    first = solved[best]
     # Second pass: the priors weighted by the residual scale the data show.
-    noise = max(float(_noise(params, problem)), 1e-9 * float(wall.mean_radius()))
+    noise = max(float(first["noise"]), 1e-9 * radius)
     problem = eqx.tree_at(lambda p: p.noise, problem, jnp.asarray(noise))
-    start_cost = float(_cost(_take(starts, chosen[best]), problem, residuals))
-    params, result2, final, steps2 = _solve(params, problem, residuals, jnp.asarray(rtol),
-                                            jnp.asarray(atol), max_steps)
-    sigma, cov = _sigma(params, problem, data_rows, jnp.sum(problem.weight))
-    final = float(final)
-    failed = result if result != optx.RESULTS.successful else result2
-    converged, message = _verdict(failed, final, start_cost, (params, sigma))
-    close = [normalized(solved[i][0]) for i in range(len(solved)) if i != best
+    out = _source_solve(first["value"], _take(starts, chosen[best]), problem,
+                        jnp.asarray(rtol), jnp.asarray(atol), max_steps)
+    params, sigma, final = out["value"], out["sigma"], float(out["cost"])
+    failed = first["result"] if first["result"] != optx.RESULTS.successful else out["result"]
+    converged, message = _verdict(failed, final, float(out["origin_cost"]), (params, sigma))
+    q, sq = float(params.inverse_distance), float(sigma.inverse_distance)
+    if converged and q < -3 * sq:
+        # No lamp or sun sends converging light; within its sigma of 0 it is parallel light.
+        converged, message = False, (f"the fitted light converges (inverse_distance {q:.4f} "
+                                     f"+- {sq:.4f} < 0): no lamp or sun fits the ridges")
+    close = [normalized(solved[i]["value"]) for i in range(len(solved)) if i != best
              and cost[i] <= 1.01 * cost[best]
-             and abs(float(solved[i][0].inverse_distance - params.inverse_distance)) > 0.02]
+             and abs(float(solved[i]["value"].inverse_distance - params.inverse_distance)) > 0.02]
     return {
         "params": normalized(params),
         "sigma": sigma,
         "converged": converged,
         "message": message,
         "cost": final,
-        "start_cost": start_cost,
+        "start_cost": float(out["origin_cost"]),
         "alternatives": close,
-        "steps": int(steps) + int(steps2),
+        "steps": int(first["steps"]) + int(out["steps"]),
         "noise": noise,
-        "covariance": np.asarray(cov),
+        "covariance": np.asarray(out["covariance"]),
+        "distances": np.asarray(out["distances"])[: len(points)],
         "problem": problem,
     }
-
-
-@eqx.filter_jit
-def point_distances(params, problem):
-    """Signed distances (P,) of the ridge points to the fitted caustics (length units)."""
-    return distances(params, problem)[0]
 
 
 def correlation_factor(residuals, max_lag=30):

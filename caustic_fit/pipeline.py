@@ -171,6 +171,7 @@ def source_doc(result, wall, pmap):
     xy, cxy = source_position(p, wall, cov)
     # Parallel within its uncertainty: the position would be a number without meaning.
     parallel = xy is None or q <= 2 * sq
+    q = max(q, 0.0)  # a fit just past parallel light (converging within its sigma)
     doc = {"kind": "parallel" if parallel else "point",
            "inside": bool(q > 1.0),
            "x": None if parallel else float(xy[0]), "y": None if parallel else float(xy[1]),
@@ -206,7 +207,7 @@ def estimate_photo(lum, wall, settings, bounces=None, outline=None, photo="photo
                          **_fit_options(settings))
     problem = res["problem"]
     scale = px_per_unit(pmap)
-    d = np.asarray(fit.point_distances(res["params"], problem))[: len(points)] * scale
+    d = res["distances"] * scale
     inlier = np.abs(d) <= settings["robust"]["scale"] * R * scale
     few = inlier.sum() < max(10, settings["extraction"]["min_inlier_fraction"] * len(d))
     if res["converged"] and few:
