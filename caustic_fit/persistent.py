@@ -106,10 +106,11 @@ def _save(key, exported):
     if folder is None:
         return exported
     try:
+        data = exported.serialize()
         folder.mkdir(parents=True, exist_ok=True)
         tmp = folder / f"{key}.{os.getpid()}.tmp"
-        tmp.write_bytes(exported.serialize())
+        tmp.write_bytes(data)
         tmp.replace(folder / f"{key}.bin")
-    except OSError:
+    except (OSError, ImportError):  # a read-only cache, or no flatbuffers: this process only
         pass
     return exported
