@@ -101,8 +101,12 @@ class PhotoFit:
 
 
 def px_per_unit(pmap):
-    """The plane map's mean scale, px per length unit."""
-    return math.sqrt(abs(np.linalg.det(pmap.H[:2, :2])))
+    """The plane map's mean scale at the cavity frame's origin, px per length unit (for a
+    homography the scale changes across the plane: this is the one at the wall's centre)."""
+    H = pmap.H
+    w = H[2, 2]  # the origin (0, 0, 1) maps to H[:, 2]
+    J = (H[:2, :2] - np.outer(H[:2, 2] / w, H[2, :2])) / w
+    return math.sqrt(abs(np.linalg.det(J)))
 
 
 def similarity_map(ellipse, wall):
@@ -124,7 +128,7 @@ def similarity_map(ellipse, wall):
     return PlaneMap(H, "affine")
 
 
-def measure(lum, wall, settings, outline=None, similarity=False):
+def measure(lum, wall, settings, outline=None, similarity=False, camera=None):
     """Outline, plane map, ridges and the ridge points in the cavity frame.
 
     Raises:
@@ -134,9 +138,9 @@ def measure(lum, wall, settings, outline=None, similarity=False):
     from caustic_fit import ridges
 
     ex = settings["extraction"]
-    ellipse, pmap, r = ridges.photo_ridges(lum, wall, outline, ex["correct_bias"],
+    ellipse, pmap, r = ridges.photo_ridges(lum, wall, outline, ex["correct_bias"], camera,
                                            min_length=ex["min_length_px"])
-    if similarity:
+    if similarity and pmap.kind == "affine":
         pmap = similarity_map(ellipse, wall)
     if len(r) < 10:
         raise RunError("no caustic ridges found inside the outline")
@@ -184,7 +188,7 @@ def source_doc(result, wall, pmap):
 
 
 def estimate_photo(lum, wall, settings, bounces=None, outline=None, photo="photo",
-                   similarity=False, reflectivity=True):
+                   similarity=False, reflectivity=True, camera=None):
     """Run estimate-source on one luminance image.
 
     Arguments:
@@ -192,6 +196,8 @@ def estimate_photo(lum, wall, settings, bounces=None, outline=None, photo="photo
         wall: the cavity. settings: ``load_settings("estimate-source")``.
         bounces: bounces in the model (default settings.model.bounces).
         outline: an ``outline.ImageEllipse`` by hand, or None to find it.
+        camera: a ``camera.Camera`` (the photo already undistorted with it) or None; with
+            it an oblique view is mapped by the plane's homography (``measure``).
 
     Returns:
         A ``PhotoFit``; its ``doc`` is the JSON document. A fit that does not converge
@@ -201,7 +207,7 @@ def estimate_photo(lum, wall, settings, bounces=None, outline=None, photo="photo
         RunError, InputError: see ``measure``.
     """
     bounces = settings["model"]["bounces"] if bounces is None else int(bounces)
-    ellipse, pmap, r, points = measure(lum, wall, settings, outline, similarity)
+    ellipse, pmap, r, points = measure(lum, wall, settings, outline, similarity, camera)
     R = float(wall.mean_radius())
     res = fit.fit_source(points, wall, bounces, robust_scale=settings["robust"]["scale"] * R,
                          **_fit_options(settings))
@@ -491,7 +497,7 @@ def run_estimate_source(args):
 
     def work(photo):
         pf = estimate_photo(_read(photo, args, camera), wall, settings, args.bounces, outline,
-                            photo)
+                            photo, camera=camera)
         if args.overlay:
             draw_fit(_overlay_path(args.overlay, photo, many), pf)
         return pf.doc

@@ -749,27 +749,40 @@ def wall_band_px(ellipse):
     return max(5.0, 0.03 * ellipse.axes[1])
 
 
-def photo_ridges(lum, wall, outline=None, correct_bias=True, **options):
+def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None, **options):
     """Outline, plane map and ridges of one luminance image.
 
     Arguments:
         lum: (H, W) float32 linear luminance (undistorted if a camera is known).
         wall: the cavity (``caustic_fit.io.wall_from_spec``).
         outline: an ``outline.ImageEllipse`` given by hand, or None to find it.
+        camera: a ``camera.Camera`` or None. With it, an oblique view (the rim found
+            apart from the plane's outline, or a hand-given outline of a circular wall
+            that is not round) is mapped by the plane's homography
+            (``outline.plane_homography``); otherwise, and always without a camera, by
+            the affine map of a top-down view.
         options: keyword options of ``extract_ridges`` (min_length, rel_low, ...).
 
     Returns:
         (ellipse, plane_map, Ridges).
 
     Raises:
-        RunError: no outline found. InputError: the cavity does not fit the outline.
+        RunError: no outline found. InputError: the cavity does not fit the outline, or
+            an oblique view with a camera of a wall that is not a circle.
     """
     from caustic_fit import outline as ol
 
+    rim = None
     if outline is None:
         cx, cy, A, B, _ = ol.footprint_ellipse(wall)
-        outline = ol.find_outline(lum, cavity_aspect=B / A)
-    pmap = ol.plane_map(outline, wall)
+        outline, rim = ol.find_outlines(lum, cavity_aspect=B / A)
+    a, b = outline.axes
+    # 2% flattening: a top-down view of a round wall is round to the outline's 0.2%
+    oblique = rim is not None or (type(wall).__name__ == "Circle" and b < 0.98 * a)
+    if camera is not None and oblique:
+        pmap = ol.plane_homography(outline, wall, camera.K, rim)
+    else:
+        pmap = ol.plane_map(outline, wall)
     mask = outline.mask(lum.shape, wall_band_px(outline))
     if not mask.any():
         raise RunError("the outline leaves no floor inside its wall band")
@@ -867,7 +880,8 @@ def run_ridges(args):
     options = {"min_length": args.min_length}
     if args.no_relative_floor:
         options.update(rel_low=0.0, rel_high=0.0, adapt_noise=False)
-    ellipse, pmap, r = photo_ridges(lum, wall, ellipse, not args.no_bias_correction, **options)
+    ellipse, pmap, r = photo_ridges(lum, wall, ellipse, not args.no_bias_correction, camera,
+                                    **options)
     if args.overlay:
         draw_overlay(args.overlay, lum, ellipse, r)
     if len(r) == 0:

@@ -71,16 +71,20 @@ def test_circle_poses_contain_the_true_pose():
     assert best < 1e-5
 
 
-def test_oblique_render_outline_and_homography():
+@pytest.fixture(scope="module")
+def oblique_render():
+    scene = oblique_scene(32.0)
+    res = render.render(scene)
+    return scene, to_luminance(res.image, gamma=scene.sensor["gamma"]), truth.sidecar(scene, res)
+
+
+def test_oblique_render_outline_and_homography(oblique_render):
     """A small oblique render (tilt 32 deg, 4e6 rays): the floor's outline is found (not
     the rim, nor the cup's shadow on the table, a larger ellipse the rim rule once took),
     and the homography from it maps the plane within 1 px and 1% of R of the truth.
     Measured: 0.60 px, 0.62% of R, from an outline centre 0.44 px off (the renders'
     aliased floor edge, see test_outline); exact ellipses give 1e-5 px (test above)."""
-    scene = oblique_scene(32.0)
-    res = render.render(scene)
-    lum = to_luminance(res.image, gamma=scene.sensor["gamma"])
-    doc = truth.sidecar(scene, res)
+    scene, lum, doc = oblique_render
     plane, rim = outline.find_outlines(lum)
     t = ellipse(doc["outline"]["plane"]["ellipse"])
     assert np.hypot(*np.subtract(plane.center, t.center)) < 1.0
@@ -97,3 +101,20 @@ def test_plane_homography_refuses_a_non_circular_wall():
     e = outline.ImageEllipse.make((400, 300), (120, 100), 0)
     with pytest.raises(InputError, match="circular"):
         outline.plane_homography(e, wall_from_spec("ellipse:a=40,b=30"), np.eye(3))
+
+
+def test_photo_ridges_maps_an_oblique_view_by_its_homography(oblique_render):
+    """The photo commands' path (``ridges.photo_ridges``): with a camera the oblique view
+    gets the plane's homography (within the 1 px of the test above); without one, the
+    affine map of a top-down view, which is off by far more across this tilted plane."""
+    from caustic_fit.camera import Camera
+    from caustic_fit.ridges import photo_ridges
+
+    scene, lum, doc = oblique_render
+    cam = Camera(np.array(doc["camera"]["K"]), np.zeros(5), lum.shape[::-1])
+    _, pmap, _ = photo_ridges(lum, scene.wall, camera=cam)
+    assert pmap.kind == "homography"
+    assert errors(pmap, doc["camera"]["plane_homography"], 40.0)[0] < 1.0
+    _, affine, _ = photo_ridges(lum, scene.wall)
+    assert affine.kind == "affine"
+    assert errors(affine, doc["camera"]["plane_homography"], 40.0)[0] > 5.0
