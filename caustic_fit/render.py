@@ -26,7 +26,15 @@ Parallel light crosses the rim plane uniformly over the opening (rejection sampl
 the footprint's bounding box), weight E * A / N. Rays that do not land on the floor
 inside the cup (the table outside, the sky) are dropped from the Monte Carlo: the table
 and the walls are shaded in closed form per pixel (direct light with the cup's shadow),
-which costs no rays and no noise.
+which costs no rays and no noise. A landing the camera does not see (behind the near wall
+of an oblique view) keeps its flux but goes to no pixel.
+
+Antialiasing. Each photon is splatted bilinearly (a tent kernel of 1 px), so a pixel on
+the floor's edge gets the floor's light of the part of its footprint that is floor; the
+other surfaces add their radiance weighted by the rest of the same footprint (the tent's
+share, in closed form from the pixel's signed distance to the floor's outline curve), so
+the edge is antialiased like the splat (``shade``, ``floor_share``). The other edges (the
+rim's outer edge, the table) are shaded at pixel centres: hard, but with no dark line.
 
 Units. Irradiance is measured in units of E_ref, the direct irradiance the source would
 give an unshadowed horizontal surface at the footprint's centre (point source) or any
@@ -804,6 +812,15 @@ def _pixel_photons(kernel, light, camera, key, n, valid, bounces, refl):
     lx, ly, order, weight = _trace_chunk(kernel, light, key, n, valid, bounces)
     weight = weight * refl ** jnp.maximum(order, 0).astype(F32)
     u, v = _project_plane_f32(camera, *kernel.to_world(lx, ly))
+    if isinstance(camera, Pinhole):
+        # a landing the camera does not see (behind the near wall: its line of sight is
+        # outside the footprint at the rim's height) goes to no pixel; it keeps its flux
+        C = camera.center.astype(F32)
+        t = light.D / C[2]
+        cx, cy = kernel.to_local(C[0] + 0 * lx, C[1] + 0 * ly)
+        mx, my = lx + t * (cx - lx), ly + t * (cy - ly)
+        seen = kernel.inside(mx, my) if kernel.kind != "fourier" else kernel.gauge(mx, my) < 1
+        u = jnp.where(seen, u, -10.0)
     return u, v, order, weight
 
 
@@ -888,8 +905,9 @@ def trace_floor(scene, rays=None, seed=None, progress=False):
 
     Returns:
         (flux (H, W) float64, flux per bounce order (N+1,) float64, seconds): ``flux`` is
-        the flux landing in each pixel (bilinear splat) in E_ref * mm^2; ``flux / pixel
-        area on the floor`` is the irradiance in units of E_ref.
+        the flux landing in each pixel (bilinear splat; landings the camera does not see
+        left out) in E_ref * mm^2; ``flux / pixel area on the floor`` is the irradiance in
+        units of E_ref. The flux per order counts every landing, seen or not.
     """
     rays = scene.rays if rays is None else int(rays)
     seed = scene.seed if seed is None else int(seed)
@@ -1121,11 +1139,140 @@ def rim_glints(scene, samples=4096):
     return X[idx]
 
 
-def shade(scene, floor_flux):
+_EDGE_STEP_PX = 0.25  # spacing of the floor's outline polyline, px
+
+
+def tent_share(d, nx, ny):
+    """Share of the splat's footprint on one side of a line: the integral of the tent
+    kernel T(x) T(y), T(t) = max(0, 1 - |t|), over n . (x, y) < d (n unit).
+
+    n . (X, Y) with X and Y tent-distributed is the sum of four uniform variables, of widths
+    |nx|, |nx|, |ny|, |ny|; its distribution function is the second central differences
+    (steps a = |nx| and b = |ny|) of z_+^4 / (24 a^2 b^2). Widths below 1e-3 are raised to
+    1e-3 (a change of the distribution below 1e-6 px^2 in variance, no cancellation).
+    """
+    a = np.maximum(np.abs(nx), 1e-3)
+    b = np.maximum(np.abs(ny), 1e-3)
+    out = 0.0
+    for sa, wa in ((-1, 1.0), (0, -2.0), (1, 1.0)):
+        for sb, wb in ((-1, 1.0), (0, -2.0), (1, 1.0)):
+            out = out + wa * wb * np.maximum(d + sa * a + sb * b, 0.0) ** 4
+    return np.clip(out / (24 * a * a * b * b), 0.0, 1.0)
+
+
+def _outline_px(scene, z):
+    """The footprint curve at height z in pixels: a closed polyline, spacing <= 0.25 px."""
+    wall, cam = scene.wall, scene.camera
+
+    def project(n):
+        theta = np.linspace(-np.pi, np.pi, n, endpoint=False)
+        xy = np.asarray(wall.point(jnp.asarray(theta)), float)
+        X = np.concatenate([xy, np.full((n, 1), float(z))], -1)
+        return np.asarray(cam.project(jnp.asarray(X)), float)
+
+    coarse = project(1024)
+    step = np.max(np.hypot(*(np.roll(coarse, -1, 0) - coarse).T))
+    # a power of two: few array sizes, so that JAX compiles its operations few times
+    return project(1024 * 2 ** max(0, math.ceil(math.log2(step / _EDGE_STEP_PX))))
+
+
+def _signed_distance_px(curve, q):
+    """Signed distance (px, > 0 inside), outward normal and inward curvature (1/px) of the
+    closed polyline ``curve`` (n, 2), dense and convex-like, at the points ``q`` (m, 2)."""
+    from scipy.spatial import cKDTree
+
+    nxt, prv = np.roll(curve, -1, 0), np.roll(curve, 1, 0)
+    orient = np.sign(np.sum(curve[:, 0] * nxt[:, 1] - nxt[:, 0] * curve[:, 1]))
+    seg = nxt - curve  # segment i runs from vertex i to i + 1
+    seg_len = np.hypot(seg[:, 0], seg[:, 1])
+    tangent = seg / seg_len[:, None]
+    normal = orient * np.stack([tangent[:, 1], -tangent[:, 0]], -1)  # outward
+    a, b = curve - prv, nxt - curve  # the circle through three vertices: curvature
+    cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    kappa = orient * 2 * cross / (np.hypot(*a.T) * np.hypot(*b.T) * np.hypot(*(nxt - prv).T))
+    _, i = cKDTree(curve).query(q)
+    n = len(curve)
+    best_d = np.full(len(q), np.inf)
+    best_s = np.zeros(len(q), int)
+    for s in (i, (i - 1) % n):  # the two segments at the nearest vertex
+        t = np.clip(np.sum((q - curve[s]) * tangent[s], -1), 0, seg_len[s])
+        foot = curve[s] + t[:, None] * tangent[s]
+        dist = np.hypot(*(q - foot).T)
+        better = dist < best_d
+        best_d, best_s = np.where(better, dist, best_d), np.where(better, s, best_s)
+    sd = np.sum((curve[best_s] - q) * normal[best_s], -1)  # the segment's line, > 0 inside
+    return sd, normal[best_s], 0.5 * (kappa[best_s] + kappa[(best_s + 1) % n])
+
+
+def floor_share(scene, surface):
+    """Share of each pixel's footprint (the splat's tent kernel) that sees the floor.
+
+    The floor the camera sees is the image of the footprint at z = 0 intersected with the
+    image of the footprint at z = D (the opening it is seen through; the same curve for a
+    top-down camera). Pixels within 2 px of either curve get the tent's share of the
+    curve's inner side, from their signed distance to a dense polyline of the curve, its
+    normal and, to first order, its curvature (the disc is smaller than its tangent
+    half-plane: d - kappa Var(t) / 2 with Var(t) = 1/6 px^2 along the tangent). Where the
+    two curves cross (both within 1.5 px: a few pixels of an oblique view) the share is that
+    of the wedge between both lines. Elsewhere the share is 1 on the floor, 0 off.
+
+    Returns:
+        (H, W) float64.
+    """
+    H, W = surface.shape
+    share = (surface == FLOOR).astype(float)
+    heights = [0.0] if isinstance(scene.camera, Orthographic) else [0.0, scene.wall_height]
+    curves = [_outline_px(scene, z) for z in heights]
+    offsets = np.arange(-2, 3)
+    cand = []
+    for c in curves:  # pixels within 2 px of a vertex (every 4th: 1 px apart at most)
+        base = np.rint(c[::4]).astype(np.int64)
+        u, v = np.broadcast_arrays(base[:, 0, None, None] + offsets[None, :, None],
+                                   base[:, 1, None, None] + offsets[None, None, :])
+        u, v = u.ravel(), v.ravel()
+        ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        cand.append(v[ok] * W + u[ok])
+    idx = np.unique(np.concatenate(cand))
+    if len(idx) == 0:
+        return share
+    q = np.stack([idx % W, idx // W], -1).astype(float)
+    lines = []
+    for c in curves:
+        d, n, kappa = _signed_distance_px(c, q)
+        lines.append((d - kappa / 12, n))
+    f = np.prod([tent_share(d, n[:, 0], n[:, 1]) for d, n in lines], 0)
+    if len(lines) == 2:
+        # where the two curves cross, the footprint meets both lines: the tent's share of
+        # the wedge, by a 64 x 64 tent-weighted midpoint rule (a few pixels)
+        (d0, n0), (d1, n1) = lines
+        both = np.flatnonzero((np.abs(d0) < 1.5) & (np.abs(d1) < 1.5))
+        t = (np.arange(64) + 0.5) / 32 - 1
+        w = 1 - np.abs(t)
+        w2 = (w[:, None] * w[None, :] / np.sum(w) ** 2).ravel()
+        x, y = np.meshgrid(t, t, indexing="ij")
+        x, y = x.ravel(), y.ravel()
+        for k in both:
+            inside = ((n0[k, 0] * x + n0[k, 1] * y < d0[k])
+                      & (n1[k, 0] * x + n1[k, 1] * y < d1[k]))
+            f[k] = w2 @ inside
+    share.ravel()[idx] = f
+    return share
+
+
+def shade(scene, floor_flux, antialias=True):
     """Compose the linear image: every surface's albedo times its irradiance.
+
+    The floor's light comes from the splat (``trace_floor``: each photon spread over the
+    pixels by a tent kernel), so a pixel on the floor's edge receives the floor's light of
+    the part of its footprint that is floor. It receives the other surface's radiance
+    (shaded at its centre, or for a floor pixel at the nearest pixel that is not floor)
+    weighted by the rest of the same footprint (``floor_share``): the floor's edge is
+    antialiased like the splat, with no dark line along it.
 
     Arguments:
         scene: the ``Scene``. floor_flux: (H, W) flux per pixel from ``trace_floor``.
+        antialias: False shades every pixel at its centre only, the floor's light kept on
+            floor pixels (the renderer before antialiasing, for comparisons).
 
     Returns:
         (radiance (H, W) float32 in units of a white surface at E_ref, surface (H, W)).
@@ -1135,14 +1282,39 @@ def shade(scene, floor_flux):
     rim_gauge = 1 + ex["rim_width_mm"] / float(scene.wall.mean_radius())
     surface, point, normal = _see(kernel, cam, jnp.asarray(scene.wall_height), rim_gauge)
     E = _irradiance(scene, kernel, surface, point, normal)
-    floor = jnp.asarray(floor_flux) * _floor_density(cam, point)
-    surface, point, E, floor = (np.asarray(a) for a in (surface, point, E, floor))
+    if isinstance(cam, Orthographic) or not antialias:
+        density = _floor_density(cam, point)
+    else:  # the floor's density where each pixel's ray meets z = 0, seen or not
+        density = _floor_density(cam, _plane_points(cam))
+    surface, point, E, density = (np.asarray(a) for a in (surface, point, E, density))
+    floor = np.where(floor_flux > 0, floor_flux * density, 0.0)  # no 0 * inf (the sky)
     albedo = np.select(
         [surface == FLOOR, surface == TABLE, surface == RIM, surface == SKY],
         [ex["floor_albedo"], _table_texture(point, ex, scene.seed), 0.9 * ex["wall_albedo"] + 0.1, 0],
         ex["wall_albedo"])
-    light = np.where(surface == FLOOR, floor, E) + ex["ambient"]
-    return (albedo * light).astype(np.float32), surface
+    if not antialias:
+        light = np.where(surface == FLOOR, floor, E) + ex["ambient"]
+        return (albedo * light).astype(np.float32), surface
+    from scipy import ndimage
+
+    share = floor_share(scene, surface)
+    other = albedo * (E + ex["ambient"])  # the surface that is not floor, where it is seen
+    on_floor = surface == FLOOR
+    edge = on_floor & (share < 1)
+    if edge.any() and not on_floor.all():
+        _, (jj, ii) = ndimage.distance_transform_edt(on_floor, return_indices=True)
+        other[edge] = other[jj[edge], ii[edge]]
+    radiance = ex["floor_albedo"] * (floor + ex["ambient"] * share) + (1 - share) * other
+    return radiance.astype(np.float32), surface
+
+
+def _plane_points(camera):
+    """(H, W, 3) points where each pixel's ray meets the plane z = 0 (pinhole camera)."""
+    H, W = camera.height, camera.width
+    v, u = jnp.meshgrid(jnp.arange(H, dtype=float), jnp.arange(W, dtype=float), indexing="ij")
+    origin, d = camera.pixel_rays(jnp.stack([u, v], -1))
+    t = -origin[..., 2] / jnp.minimum(d[..., 2], -_TINY)
+    return origin + t[..., None] * d
 
 
 # ---------------------------------------------------------------------------------------

@@ -621,3 +621,177 @@ def test_benchmark_scenes_load():
     assert {"Circle", "Ellipse", "Fourier", "sun", "lamp", "Pinhole", "Orthographic",
             "jpeg"} <= kinds
     assert {f"fig2-{c}" for c in "abcde"} <= names
+
+
+# ---------------------------------------------------------------------------------------
+# The floor's edge is antialiased like the splat
+# ---------------------------------------------------------------------------------------
+
+
+def _tent_cdf(x):
+    x = np.clip(x, -1, 1)
+    return np.where(x < 0, 0.5 * (1 + x) ** 2, 1 - 0.5 * (1 - x) ** 2)
+
+
+def _tent_share_of_intervals(H, W, interval, n=1000):
+    """Reference: the integral of the splat's tent T(u - i) T(v - j) over a region given
+    by ``interval(u) -> (lo, hi)``, its v-interval at each u (empty: lo >= hi): midpoint
+    quadrature over u (n nodes on each side of the tent's kink), exact over v."""
+    out = np.zeros((H, W))
+    t = (np.arange(n) + 0.5) / n
+    j = np.arange(H)[:, None]
+    for i in range(W):
+        u = np.concatenate([i - 1 + t, i + t])
+        w = np.concatenate([t, 1 - t]) / n
+        lo, hi = interval(u)
+        cover = np.where(hi > lo, _tent_cdf(hi[None] - j) - _tent_cdf(lo[None] - j), 0.0)
+        out[:, i] = cover @ w
+    return out
+
+
+def _disc_interval(cu, cv, R):
+    def interval(u):
+        h = np.sqrt(np.maximum(R * R - (u - cu) ** 2, 0))
+        return cv - h, cv + h
+    return interval
+
+
+def _flat_lit_scene(**camera):
+    """Sun at the zenith, no reflections: the floor and the rim both get E_ref, the floor
+    (albedo 0.85) brighter than the rim (0.9 * 0.2 + 0.1 = 0.28), no ambient light; a rim
+    band 10 mm wide keeps the table away from the floor's edge."""
+    return make_scene({"kind": "circle", "radius": 20.0},
+                      {"kind": "parallel", "from_deg": 0.0, "elevation_deg": 90.0},
+                      D=10.0, bounces=0, reflectivity=0.0,
+                      camera=dict({"kind": "orthographic", "width": 96, "height": 90,
+                                   "px_per_mm": 1.9, "center_px": [47.3, 44.6]}, **camera),
+                      extras={"wall_albedo": 0.2, "rim_width_mm": 10.0})
+
+
+FLOOR_RAD, RIM_RAD = 0.85, 0.28
+
+
+def test_floor_edge_shading_matches_the_exact_share_of_a_disc():
+    """Fed the splat's expected flux of a uniformly lit floor (the tent's exact share of
+    the disc per pixel, by quadrature), ``shade`` gives every pixel within 3 px of the
+    floor's edge share * floor + (1 - share) * rim: within 1e-3 (measured 9e-5: the
+    half-plane share with its first-order curvature term on a 38 px disc, float32). The
+    unantialiased shading (rim pixels shaded at their centre, floor light kept on floor
+    pixels only) is off by up to ~0.4 there: the test can fail."""
+    scene = _flat_lit_scene()
+    cam = scene.camera
+    R, (cu, cv) = 20.0 * 1.9, (47.3, 44.6)
+    share = _tent_share_of_intervals(90, 96, _disc_interval(cu, cv, R))
+    flux = share / float(cam.scale) ** 2  # E_ref * mm^2 per pixel
+    v, u = np.mgrid[0:90, 0:96]
+    near = np.abs(np.hypot(u - cu, v - cv) - R) < 3
+    want = FLOOR_RAD * share + RIM_RAD * (1 - share)
+    rad, surface = render.shade(scene, flux)
+    assert set(np.unique(surface[near])) == {render.FLOOR, render.RIM}
+    err = np.abs(rad - want)[near]
+    print("antialiased: max error", err.max())
+    assert err.max() < 1e-3
+    old, _ = render.shade(scene, flux, antialias=False)
+    assert np.abs(old - want)[near].max() > 0.1
+
+
+def test_floor_edge_of_a_render_is_where_the_floor_ends():
+    """A whole render (4M photons of the zenith sun): the light missing (or in excess)
+    across the edge band, against share * floor + (1 - share) * rim, divided by the
+    contrast and the circumference, is the edge's displacement: 0 within 0.02 px (Monte
+    Carlo noise of the band sum: ~0.005 px; measured 0.001 px). The unantialiased shading
+    moves it by F / (6 (F - rim)) = 0.25 px toward the dark side (measured 0.243 px)."""
+    scene = _flat_lit_scene()
+    R, (cu, cv) = 20.0 * 1.9, (47.3, 44.6)
+    share = _tent_share_of_intervals(90, 96, _disc_interval(cu, cv, R))
+    v, u = np.mgrid[0:90, 0:96]
+    band = np.abs(np.hypot(u - cu, v - cv) - R) < 3
+    want = FLOOR_RAD * share + RIM_RAD * (1 - share)
+    flux, _, _ = render.trace_floor(scene.replace(rays=1 << 22, seed=2))
+    scale = (FLOOR_RAD - RIM_RAD) * 2 * np.pi * R
+    shift = {}
+    for aa in (True, False):
+        rad, _ = render.shade(scene, flux, antialias=aa)
+        shift[aa] = (rad - want)[band].sum() / scale
+    print("edge displacement (px, + outward): antialiased", shift[True], "not", shift[False])
+    assert abs(shift[True]) < 0.02
+    assert shift[False] < -0.2
+
+
+OBLIQUE = {"kind": "pinhole", "width": 160, "height": 120, "focal_px": 170.0,
+           "distance": 260.0, "tilt_deg": 35.0, "azimuth_deg": -70.0}
+
+
+def _conic_interval(K, R_wc, t, z, radius):
+    """The v-interval at each u of the image of the disc |(x, y)| < radius at height z, by
+    the circle's conic through the plane's homography (pinhole, no distortion)."""
+    Hz = K @ np.column_stack([R_wc[:, 0], R_wc[:, 1], R_wc[:, 2] * z + t])
+    Hi = np.linalg.inv(Hz)
+    Q = Hi.T @ np.diag([1.0, 1.0, -radius**2]) @ Hi
+    centre = Hz @ [0.0, 0.0, 1.0]
+    inside_sign = np.sign(centre @ Q @ centre)
+
+    def interval(u):
+        # (u, v, 1) Q (u, v, 1) = a v^2 + b v + c
+        a = Q[1, 1] + 0 * u
+        b = 2 * (Q[0, 1] * u + Q[1, 2])
+        c = Q[0, 0] * u * u + 2 * Q[0, 2] * u + Q[2, 2]
+        disc = b * b - 4 * a * c
+        r = np.sqrt(np.maximum(disc, 0))
+        v1, v2 = (-b - r) / (2 * a), (-b + r) / (2 * a)
+        lo, hi = np.minimum(v1, v2), np.maximum(v1, v2)
+        mid = 0.5 * (lo + hi)
+        ok = (disc > 0) & (inside_sign * (a * mid * mid + b * mid + c) > 0)
+        return np.where(ok, lo, 0.0), np.where(ok, hi, 0.0)
+
+    return interval
+
+
+def test_floor_share_of_an_oblique_view_matches_the_two_conics():
+    """Tilted pinhole camera: the floor seen is the image of the footprint at z = 0 (the far
+    wall's foot) within the image of the opening at z = D (the near rim hides the rest).
+    Reference: the tent's share of the intersection of the two conics (the circle through
+    each plane's homography), by quadrature. Agreement within 2e-3 at every pixel (measured
+    1.4e-3; the product of both shares alone was off by 0.09 at the two crossings); the
+    pixel-centre classification is off by up to 0.5 on the same pixels."""
+    scene = make_scene(CIRCLE, {"kind": "point", "x": -70.0, "y": -120.0, "height": 170.0},
+                       D=30.0, camera=OBLIQUE)
+    K, _, R_wc, t = render.camera_matrix(scene.camera)
+    near, far = _conic_interval(K, R_wc, t, 30.0, 40.0), _conic_interval(K, R_wc, t, 0.0, 40.0)
+
+    def seen(u):
+        (a, b), (c, d) = near(u), far(u)
+        return np.maximum(a, c), np.minimum(b, d)
+
+    ref = _tent_share_of_intervals(120, 160, seen)
+    surface = render.render(scene, rays=1 << 16).surface
+    share = render.floor_share(scene, surface)
+    edge = (ref > 0) & (ref < 1)
+    print("max error", np.abs(share - ref).max(), "on", edge.sum(), "edge pixels")
+    assert edge.sum() > 300
+    # both edges are there: the far wall's foot (INNER beyond) and the near rim (RIM, OUTER)
+    assert np.isin(surface[edge], [render.INNER]).sum() > 50
+    assert np.isin(surface[edge], [render.RIM, render.OUTER]).sum() > 50
+    assert np.abs(share - ref).max() < 2e-3
+    assert np.abs((surface == render.FLOOR) - ref)[edge].max() > 0.4
+
+
+def test_hidden_floor_gives_no_light_to_the_near_wall():
+    """Tilted camera, black walls, no ambient light: photons land on the floor behind the
+    near wall (they project onto the outer face's pixels), yet those pixels stay black
+    beyond 2 px from the floor seen: the splat takes only the landings the camera sees."""
+    scene = make_scene(CIRCLE, {"kind": "point", "x": -70.0, "y": -120.0, "height": 170.0},
+                       D=30.0, camera=OBLIQUE, extras={"wall_albedo": 0.0})
+    res = render.render(scene, rays=1 << 20)
+    from scipy import ndimage
+
+    far = ndimage.distance_transform_edt(res.surface != render.FLOOR) > 2
+    outer = far & (res.surface == render.OUTER)
+    ph = render.trace_photons(scene, rays=1 << 18)
+    landed = ph["order"] >= 0
+    X = np.column_stack([ph["x"][landed], ph["y"][landed], np.zeros(landed.sum())])
+    uv = np.rint(truth.project(scene, X[:, :2])).astype(int)
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] < 160) & (uv[:, 1] >= 0) & (uv[:, 1] < 120)
+    hits = outer[uv[ok, 1], uv[ok, 0]]
+    assert outer.sum() > 300 and hits.mean() > 0.05  # the hidden floor behind the wall
+    assert res.radiance[outer].max() == 0
