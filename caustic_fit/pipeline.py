@@ -162,9 +162,16 @@ def source_position(params, wall, cov):
     return np.asarray(where(flat)), J @ cov @ J.T
 
 
+@jax.jit
+def _to_data_frame(params, xy, free):
+    # jitted: op by op, each of the few array operations is a compile (or a cache lookup)
+    # of its own in a new process, and the reflectivity calls this for several shapes
+    return params.to_data_frame(xy, free)
+
+
 def _data_frame_px(params, problem, pmap, xy):
     """Model-frame points (..., 2) -> pixels, through the fitted frame correction."""
-    data = np.asarray(params.to_data_frame(jnp.asarray(xy), problem.frame_free))
+    data = np.asarray(_to_data_frame(params, jnp.asarray(xy), problem.frame_free))
     return pmap.to_image(data)
 
 
