@@ -977,8 +977,10 @@ FLOOR, TABLE, INNER, OUTER, RIM, SKY = range(6)
 
 
 @eqx.filter_jit
-def _see(kernel, camera, D, rim_gauge):
-    """What each pixel sees: (surface (H, W) int, point (H, W, 3) mm, normal (H, W, 2)).
+def _see(kernel, camera, D, rim_gauge, plane_density=False):
+    """What each pixel sees: (surface (H, W) int, point (H, W, 3) mm, normal (H, W, 2)),
+    and with ``plane_density`` the floor's pixels per mm^2 where each pixel's ray meets the
+    plane z = 0, seen or not (meaningless for the sky's pixels).
 
     The camera's ray comes down to the rim plane z = D (nothing is higher); from there its
     horizontal line either lies inside the footprint (it goes on to the far inner wall or
@@ -1015,6 +1017,9 @@ def _see(kernel, camera, D, rim_gauge):
     nx = jnp.where(to_inner, -n_out[0], n_in[0])  # the inner face looks into the cup
     ny = jnp.where(to_inner, -n_out[1], n_in[1])
     normal = jnp.stack(kernel.dir_to_world(nx, ny), -1)
+    if plane_density:  # pixels per mm^2 of z = 0 where each ray meets it, seen or not
+        t0 = origin[..., 2] / jnp.maximum(down, _TINY)
+        return surface, point, normal, _floor_density(camera, origin + t0[..., None] * d)
     return surface, point, normal
 
 
@@ -1251,10 +1256,10 @@ def floor_share(scene, surface):
         w2 = (w[:, None] * w[None, :] / np.sum(w) ** 2).ravel()
         x, y = np.meshgrid(t, t, indexing="ij")
         x, y = x.ravel(), y.ravel()
-        for k in both:
-            inside = ((n0[k, 0] * x + n0[k, 1] * y < d0[k])
-                      & (n1[k, 0] * x + n1[k, 1] * y < d1[k]))
-            f[k] = w2 @ inside
+        for k in np.array_split(both, max(1, len(both) // 256)):
+            inside = ((n0[k, 0, None] * x + n0[k, 1, None] * y < d0[k, None])
+                      & (n1[k, 0, None] * x + n1[k, 1, None] * y < d1[k, None]))
+            f[k] = inside @ w2
     share.ravel()[idx] = f
     return share
 
@@ -1280,12 +1285,13 @@ def shade(scene, floor_flux, antialias=True):
     cam, ex = scene.camera, scene.extras
     kernel = WallKernel.from_wall(scene.wall, dtype=jnp.float64)
     rim_gauge = 1 + ex["rim_width_mm"] / float(scene.wall.mean_radius())
-    surface, point, normal = _see(kernel, cam, jnp.asarray(scene.wall_height), rim_gauge)
-    E = _irradiance(scene, kernel, surface, point, normal)
     if isinstance(cam, Orthographic) or not antialias:
+        surface, point, normal = _see(kernel, cam, jnp.asarray(scene.wall_height), rim_gauge)
         density = _floor_density(cam, point)
     else:  # the floor's density where each pixel's ray meets z = 0, seen or not
-        density = _floor_density(cam, _plane_points(cam))
+        surface, point, normal, density = _see(kernel, cam, jnp.asarray(scene.wall_height),
+                                               rim_gauge, True)
+    E = _irradiance(scene, kernel, surface, point, normal)
     surface, point, E, density = (np.asarray(a) for a in (surface, point, E, density))
     floor = np.where(floor_flux > 0, floor_flux * density, 0.0)  # no 0 * inf (the sky)
     albedo = np.select(
@@ -1306,15 +1312,6 @@ def shade(scene, floor_flux, antialias=True):
         other[edge] = other[jj[edge], ii[edge]]
     radiance = ex["floor_albedo"] * (floor + ex["ambient"] * share) + (1 - share) * other
     return radiance.astype(np.float32), surface
-
-
-def _plane_points(camera):
-    """(H, W, 3) points where each pixel's ray meets the plane z = 0 (pinhole camera)."""
-    H, W = camera.height, camera.width
-    v, u = jnp.meshgrid(jnp.arange(H, dtype=float), jnp.arange(W, dtype=float), indexing="ij")
-    origin, d = camera.pixel_rays(jnp.stack([u, v], -1))
-    t = -origin[..., 2] / jnp.minimum(d[..., 2], -_TINY)
-    return origin + t[..., None] * d
 
 
 # ---------------------------------------------------------------------------------------
