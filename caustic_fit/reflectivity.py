@@ -222,8 +222,15 @@ def _to_pixels(to_image, pts, dirs, scale):
     return px, out
 
 
-def _fit_profiles(lum, p, n, sigma, lo, hi):
+def _fit_profiles(lum, p, n, sigma, lo, hi, groups=None):
     """Fit B0 + B1 tau + B g((tau - x0) / sigma) along p + tau n, tau in [lo, hi] (px).
+
+    The shift x0 (within +-1.5 px) is chosen on a grid by the least rss; with ``groups``
+    (an id per point) it is one shift per group, the least summed rss over its points
+    (neighbouring points of one caustic share the model's offset from the photo). A shift
+    chosen per point at low SNR lands where the noise adds to the profile and biases B up
+    (the largest of ~25 correlated amplitudes); shared by a block of points, the shift's
+    choice is dominated by the offset, not by any one point's noise.
 
     Returns (B, err, x0, peak_value): the amplitude, its formal standard error (from the
     residual, in units that are the same for every point), the shift and the largest
@@ -237,21 +244,27 @@ def _fit_profiles(lum, p, n, sigma, lo, hi):
                   cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT) for i in range(0, len(p), 30000)]
     ).astype(float) if len(p) else np.zeros((0, tau.size))
     T = tau.size
-    best = None
-    for x0 in np.linspace(-1.5, 1.5, 25):
+    shifts = np.linspace(-1.5, 1.5, 25)
+    rss_all, B_all, err_all = [], [], []
+    for x0 in shifts:
         h = caustic_profile((tau - x0) / sigma)
         X = np.stack([np.ones(T), tau / max(hi, 1.0), h], 1)
         XtX_inv = np.linalg.inv(X.T @ X)
         coef = prof @ (X @ XtX_inv)  # (P, 3)
         rss = np.sum((prof - coef @ X.T) ** 2, 1)
-        err = np.sqrt(rss / (T - 4) * XtX_inv[2, 2])
-        cand = [rss, coef[:, 2], err, np.full(len(p), x0)]
-        if best is None:
-            best = cand
-        else:
-            better = cand[0] < best[0]
-            best = [np.where(better, a, b) for a, b in zip(cand, best)]
-    _, B, err, x0 = best
+        rss_all.append(rss)
+        B_all.append(coef[:, 2])
+        err_all.append(np.sqrt(rss / (T - 4) * XtX_inv[2, 2]))
+    rss_all, B_all, err_all = (np.stack(v, 1) for v in (rss_all, B_all, err_all))  # (P, S)
+    if groups is None or len(p) == 0:
+        pick = np.argmin(rss_all, 1) if len(p) else np.zeros(0, int)
+    else:
+        _, inv = np.unique(groups, return_inverse=True)
+        tot = np.zeros((inv.max() + 1, len(shifts)))
+        np.add.at(tot, inv, rss_all)
+        pick = np.argmin(tot, 1)[inv]
+    rows = np.arange(len(p))
+    B, err, x0 = B_all[rows, pick], err_all[rows, pick], shifts[pick]
     return B, err, x0, prof.max(axis=1) if len(p) else np.zeros(0)
 
 
@@ -546,7 +559,10 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
         out["reason"] = "every caustic point of the model is crowded by another caustic"
         return out
 
-    B, err, x0, top = _fit_profiles(lum, px[kk, jj], npx[kk, jj], sig, lo, hi)
+    # blocks along the caustics: the jackknife's unit, and one profile shift per block
+    a = arc[kk, jj]
+    block = kk * 100000 + run_id[kk, jj] * 1000 + np.floor(a / block_px).astype(int)
+    B, err, x0, top = _fit_profiles(lum, px[kk, jj], npx[kk, jj], sig, lo, hi, groups=block)
     # clipped pixels (saturation) bias the amplitude low
     vmax = float(lum.max())
     clipped = np.mean(lum >= 0.999 * vmax) > 1e-4
@@ -563,14 +579,27 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
     if details:
         out["points"] = info
 
-    # bright points, and the lit range that matches them best
+    # bright blocks, and the lit range that matches them best. Significance is judged per
+    # block (a point's own z is ~1-3 for a faint order): the block's weighted mean amplitude
+    # over its error, the error widened for the points' shared pixels (about one
+    # independent profile per 2 sigma of caustic).
+    zb = np.zeros(len(kk))
+    for b in np.unique(block):
+        m = (block == b) & ok
+        if m.sum() == 0:
+            continue
+        wgt = 1.0 / err[m] ** 2
+        n_ind = max(1.0, (a[m].max() - a[m].min()) / (2 * sig))
+        zb[block == b] = (np.sum(wgt * B[m]) / np.sum(wgt)) * np.sqrt(np.sum(wgt)) \
+            / math.sqrt(m.sum() / min(n_ind, m.sum()))
+    info["z_block"] = zb
     bright = np.zeros(len(kk), bool)
     usable = np.zeros(N, bool)
     for k in range(N):
         sel = kk == k
         if sel.sum() < min_points:
             continue
-        zk = z[sel]
+        zk = zb[sel]
         z90 = np.percentile(zk, 90)
         if z90 < 5:
             continue  # nothing of this order stands out of the noise
@@ -601,17 +630,17 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
         near_edge = cKDTree(edges).query_ball_point(P.reshape(-1, 2)[clean_rows], 2 * sig + 2.0)
         T = len(steps)
         lit &= np.array([not any(near_edge[i * T:(i + 1) * T]) for i in range(len(kk))])
-    good = ok & use & lit & bright
+    # The points used are chosen by the model (lit, clean windows), never by their measured
+    # amplitude: keeping only the points that stand out of the noise keeps the ones the
+    # noise pushed up, and biases a faint order high (at r = 0.5 the second order's median
+    # z was 3.5: keeping z > 3 raised its mean amplitude by 10%). Dark lit points (crowded
+    # by something unmodelled) are left to the outlier rejection below.
+    good = ok & use & lit
     info.update(bright=bright, lit=lit, good=good)
-    # (bright: a lit point that is not bright is crowded by something unmodelled)
 
     H_fixed = height
     if H_fixed is None and wall_height is not None and not parallel and 0.02 < lit_param < 0.98:
         H_fixed = float(wall_height) / (1 - lit_param)
-
-    # blocks along the caustics for the jackknife
-    a = arc[kk, jj]
-    block = kk * 100000 + run_id[kk, jj] * 1000 + np.floor(a / block_px).astype(int)
 
     def solve(mask, start=None):
         return _fit(amp[mask], aerr[mask], kk[mask] + 1, f[mask], ell[mask], parallel, start,
