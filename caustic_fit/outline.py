@@ -443,6 +443,38 @@ def _blurred_profiles(lum, q, sigma, block_px=48.0):
     return out
 
 
+def inner_band_edge(lum, rim, smallest=0.85, largest=0.985, n=360):
+    """The rim band's inner edge as a scaled copy of ``rim`` (same centre, shape and angle),
+    or None where no such edge shows.
+
+    In a top-down view the floor's outline is the inner edge of the band the rim's top
+    makes; where the floor is nearly as bright as the rim that edge is too weak for the
+    RANSAC candidates and the rim's outer edge alone is found. This scans the scales
+    ``smallest`` .. ``largest`` of the rim in half-pixel steps and takes the one where the
+    median over ``n`` directions of the radial brightness change is largest: the median
+    ignores caustics that cross the scan in a few directions, while an edge all round
+    raises it everywhere. It counts as an edge when that median is at least 4 times the
+    median over all scales (a flat band gives about 1).
+
+    Arguments:
+        lum: (H, W) float32 luminance. rim: the rim's ``ImageEllipse`` in its pixels.
+
+    Returns:
+        ``ImageEllipse`` (to pixel accuracy; ``refine`` it) or None.
+    """
+    a = rim.axes[0]
+    scales = np.arange(smallest, largest, 0.5 / a)
+    ring = np.stack([ImageEllipse.make(rim.center, (rim.axes[0] * k, rim.axes[1] * k),
+                                       rim.angle_deg).points(n)[0] for k in scales], 1)
+    change = np.abs(np.diff(_blurred_profiles(lum, ring, 1.0), axis=1))  # (n, T - 1)
+    score = np.median(change, axis=0)
+    best = int(np.argmax(score))
+    if score[best] < 4 * np.median(score):
+        return None
+    k = (scales[best] + scales[best + 1]) / 2
+    return ImageEllipse.make(rim.center, (rim.axes[0] * k, rim.axes[1] * k), rim.angle_deg)
+
+
 def refine(lum, ell, half_px=None, n=720):
     """Subpixel outline: strongest gradient along ``n`` normals, then a robust ellipse fit.
 
@@ -512,6 +544,8 @@ def find_outlines(lum, cavity_aspect=1.0, rng=None, rounds=8):
     small = cv2.resize(lum, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1 else lum
     cands = ransac_candidates(small, rng=rng, rounds=rounds)
     pick, rim = choose_plane(cands, cavity_aspect)
+    if pick is not None and pick is rim:
+        pick = inner_band_edge(small, rim) or rim
     if pick is None:
         raise RunError("no outline of a cup floor or liquid surface found (no ellipse has "
                        "edges along 30% of its length); give it with --outline cx,cy,a,b,angle")
@@ -646,7 +680,7 @@ def circle_poses(ellipse, K, radius):
     if np.sum(lam > 0) == 1:  # the sign of a conic's matrix is arbitrary: two positive
         lam, Q = -lam[::-1], Q[:, ::-1]
     l3, l2, l1 = lam  # ascending from eigh: l3 < 0 < l2 <= l1
-    e1, e2, e3 = Q[:, 2], Q[:, 1], Q[:, 0]
+    e1, e3 = Q[:, 2], Q[:, 0]  # (Q[:, 1], the middle axis, lies in both planes)
     if e3[2] < 0:  # the cone's axis into the scene
         e3 = -e3
     sw, cw = math.sqrt((l1 - l2) / (l1 - l3)), math.sqrt((l2 - l3) / (l1 - l3))

@@ -51,6 +51,7 @@ side. Failure: bad arguments raise ``InputError``; finding nothing is not an err
 """
 
 import dataclasses
+import math
 
 import cv2
 import numpy as np
@@ -757,7 +758,7 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None, **opti
         wall: the cavity (``caustic_fit.io.wall_from_spec``).
         outline: an ``outline.ImageEllipse`` given by hand, or None to find it.
         camera: a ``camera.Camera`` or None. With it, an oblique view (the rim found
-            apart from the plane's outline, or a hand-given outline of a circular wall
+            off the plane's outline's centre, or an outline of a circular wall
             that is not round) is mapped by the plane's homography
             (``outline.plane_homography``); otherwise, and always without a camera, by
             the affine map of a top-down view.
@@ -777,8 +778,12 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None, **opti
         cx, cy, A, B, _ = ol.footprint_ellipse(wall)
         outline, rim = ol.find_outlines(lum, cavity_aspect=B / A)
     a, b = outline.axes
-    # 2% flattening: a top-down view of a round wall is round to the outline's 0.2%
-    oblique = rim is not None or (type(wall).__name__ == "Circle" and b < 0.98 * a)
+    # Oblique: the rim's image displaced from the plane's (the same wall curve higher up;
+    # in a top-down view the two are concentric to a pixel), or a round wall's outline
+    # flattened by more than 2% (a top-down view is round to the outline's 0.2%).
+    shift = 0.0 if rim is None else math.hypot(rim.center[0] - outline.center[0],
+                                               rim.center[1] - outline.center[1])
+    oblique = shift > max(1.0, 0.005 * a) or (type(wall).__name__ == "Circle" and b < 0.98 * a)
     if camera is not None and oblique:
         pmap = ol.plane_homography(outline, wall, camera.K, rim)
     else:

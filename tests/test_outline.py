@@ -109,3 +109,22 @@ def test_refine_is_unbiased_on_an_antialiased_disc():
     e = outline.refine(img, outline.refine(img, start, half_px=3.0))
     assert np.hypot(e.center[0] - cx, e.center[1] - cy) < 0.05
     assert np.all(np.abs(np.array(e.axes) - R) < 0.05)
+
+
+@pytest.mark.parametrize("step", [0.15, -0.15])
+def test_inner_band_edge_finds_a_weak_floor_edge(step):
+    """A floor (radius 150 px) inside a rim band (to 160 px) only 15% brighter or darker,
+    with caustic-like bright arcs crossing the band's scan and 2% noise: the inner edge is
+    found at 150 px to within the half-pixel scan step and a flat band gives None."""
+    rng = np.random.default_rng(4)
+    v, u = np.mgrid[0:400, 0:400].astype(np.float32)
+    r = np.hypot(u - 200.3, v - 199.6)
+    img = np.where(r < 150, 1.0, np.where(r < 160, 1.0 - step, 0.1)).astype(np.float32)
+    for k in range(3):  # arcs across the scan, in a few directions only
+        img += 2.0 * np.exp(-((u - 200 - 140 * np.cos(k)) ** 2 + (v - 200) ** 2) / 50.0)
+    img += rng.normal(0, 0.02, img.shape).astype(np.float32)
+    rim = outline.ImageEllipse.make((200.3, 199.6), (160.0, 160.0), 0.0)
+    inner = outline.inner_band_edge(img, rim)
+    assert inner is not None and abs(inner.axes[0] - 150.0) <= 0.5
+    flat = np.where(r < 160, 1.0, 0.1).astype(np.float32) + rng.normal(0, 0.02, img.shape).astype(np.float32)
+    assert outline.inner_band_edge(flat, rim) is None
