@@ -579,8 +579,8 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
     if details:
         out["points"] = info
 
-    # bright blocks, and the lit range that matches them best. Significance is judged per
-    # block (a point's own z is ~1-3 for a faint order): the block's weighted mean amplitude
+    # bright points, and the lit range that matches them best. For a faint order (a
+    # point's own z ~1-3) significance is judged per block: the block's weighted mean amplitude
     # over its error, the error widened for the points' shared pixels (about one
     # independent profile per 2 sigma of caustic).
     zb = np.zeros(len(kk))
@@ -599,7 +599,9 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
         sel = kk == k
         if sel.sum() < min_points:
             continue
-        zk = zb[sel]
+        # the lit edges are located as finely as the data allow: per point where the
+        # points typically stand out of the noise one by one, else per block
+        zk = z[sel] if np.median(z[sel]) >= 5 else zb[sel]
         z90 = np.percentile(zk, 90)
         if z90 < 5:
             continue  # nothing of this order stands out of the noise
