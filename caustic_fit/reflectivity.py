@@ -601,12 +601,15 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
             continue
         # the lit edges are located as finely as the data allow: per point where the
         # points typically stand out of the noise one by one, else per block
-        zk = z[sel] if np.median(z[sel]) >= 5 else zb[sel]
+        # (per block: significant at 3 sigma; a faint order's brightness varies along it
+        # by more than the per-point rule's 4:1)
+        per_point = np.median(z[sel]) >= 5
+        zk = z[sel] if per_point else zb[sel]
         z90 = np.percentile(zk, 90)
         if z90 < 5:
             continue  # nothing of this order stands out of the noise
         usable[k] = True
-        bright[sel] = zk > max(3.0, 0.25 * z90)
+        bright[sel] = zk > (max(3.0, 0.25 * z90) if per_point else 3.0)
     if usable.sum() < 2:
         out["bounces_used"] = [int(k) + 1 for k in np.flatnonzero(usable)]
         out["reason"] = ("only one bounce order is visible" if usable.sum() == 1
