@@ -87,11 +87,14 @@ from the model with the matched lit parameter.
 
 Measured (benchmarks/bench_reflectivity.py: 800 px, R = 320 px, PSF 1.5 px, 2e7 rays, two
 bounces, truth geometry), r_est +- sigma for r = 0.5 / 0.7 / 0.9:
-  lamp inside (H = 30 fitted):  0.545 +- 0.049, 0.724 +- 0.045, 0.907 +- 0.060
-  sun at 40 degrees:            0.512 +- 0.016, 0.710 +- 0.021, 0.896 +- 0.027
-  lamp outside, H fitted:       0.475 +- 0.016, 0.658 +- 0.021, 0.853 +- 0.028
-  lamp outside, rim D known:    0.510 +- 0.015, 0.713 +- 0.022, 0.914 +- 0.028
-(rms pull over the 12 cases 1.00)
+  lamp inside (H = 30 fitted):  0.517 +- 0.035, 0.701 +- 0.050, 0.900 +- 0.060
+  sun at 40 degrees:            0.494 +- 0.016, 0.691 +- 0.021, 0.888 +- 0.027
+  lamp outside, H fitted:       0.467 +- 0.017, 0.660 +- 0.023, 0.853 +- 0.027
+  lamp outside, rim D known:    0.502 +- 0.015, 0.707 +- 0.022, 0.906 +- 0.027
+Points are chosen by the model (lit, clean windows), never by their measured amplitude,
+and the profile shift is shared by a block: a faint order (r = 0.5 at low exposure, a
+point's z ~1-4) was otherwise kept only where noise pushed it up (roundtrip/interior-07:
+0.555 before, 0.478 after).
 The outside lamp with a free H is the weak case: H comes out ~180 mm for 160 (the path
 lengths are close to H, where w depends on H most, and the factor's ~3% trends along
 bounce 1 pull it), r 0.03-0.05 low at 1.5-2 sigma. Knowing the rim height (or H) fixes it.

@@ -45,8 +45,8 @@ def no_nan(out):
 
 @pytest.mark.parametrize("r", [0.5, 0.7, 0.9])
 def test_reflectivity_of_an_interior_lamp(r):
-    """|r_est - r| <= 0.05 (the acceptance). Measured on these renders: errors +0.045,
-    +0.024, +0.007 with sigma ~0.045 (the jackknife, the lamp height's share and a 3%
+    """|r_est - r| <= 0.05 (the acceptance). Measured on these renders: errors +0.017,
+    +0.001, 0.000 with sigma 0.035-0.060 (the jackknife, the lamp height's share and a 3%
     systematic floor). sigma must be finite and plausible: between 0.005 and 0.1, and
     the error within 3 sigma."""
     out = estimate(make_scene(r))
@@ -58,6 +58,21 @@ def test_reflectivity_of_an_interior_lamp(r):
     assert abs(out["value"] - r) <= 3 * out["sigma"]
     # the lamp height is fitted on the way (30 mm); loose, it is a by-product
     assert 15 < out["height"] < 60
+
+
+def test_a_faint_second_order_is_not_biased_high():
+    """roundtrip/interior-07 (r = 0.5, exposure 0.08, 1% read noise, PSF 1.6 px): the second
+    order's points have z ~1-4 each. Keeping only the points that stood out of the noise
+    (and a profile shift chosen per point) gave 0.553 here; chosen by the model, with one
+    shift per block, 0.477 +- 0.025 (over 10 other noise seeds:
+    mean 0.481, spread 0.014, mean sigma 0.027, max |error| 0.038).
+    Tolerance: the acceptance's 0.05, and the error within 3 sigma."""
+    scene = render.load_scene(render.scene_path("roundtrip/interior-07"))
+    out = estimate(scene, psf_sigma_px=float(scene.sensor["psf_sigma_px"]))
+    no_nan(out)
+    assert out["bounces_used"] == [1, 2]
+    assert abs(out["value"] - 0.5) <= 0.05
+    assert abs(out["value"] - 0.5) <= 3 * out["sigma"]
 
 
 def test_one_bounce_is_none_with_a_reason():
