@@ -16,9 +16,11 @@ priors weighted by the measured residual scale; the rotation is held for a circl
 where it is the source azimuth again.
 
 Solver: the start grid over (from_angle, inverse_distance) is scored in one vmapped
-batch; Levenberg-Marquardt (optimistix, ``throw=False``, the result checked) then runs
-from the best distinct starts, one compiled solve reused for every start and for the
-second pass that reweights the priors. Uncertainty: s^2 (J^T J)^-1 from the Jacobian of
+batch on a few hundred of the points, then again on local grids about the best;
+Levenberg-Marquardt (optimistix, ``throw=False``, the result checked) then runs from the
+best distinct starts, one compiled solve (``_source_core``, its trace kept across
+processes by ``caustic_fit.persistent``) reused for every start and for the second pass
+that reweights the priors. Uncertainty: s^2 (J^T J)^-1 from the Jacobian of
 the point and prior rows at the optimum, s^2 the robust residual variance;
 ``benchmarks/bench_fit_uncertainty.py`` (model points) and ``bench_fit_sigma.py`` (renders,
 with the correlation factor of ``correlation_factor``) check it against the spread over noise
