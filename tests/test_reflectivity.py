@@ -60,6 +60,7 @@ def test_reflectivity_of_an_interior_lamp(r):
     assert 15 < out["height"] < 60
 
 
+@pytest.mark.slow  # a 2e7-ray render; bench_roundtrip checks the same scene end to end
 def test_a_faint_second_order_is_not_biased_high():
     """roundtrip/interior-07 (r = 0.5, exposure 0.08, 1% read noise, PSF 1.6 px): the second
     order's points have z ~1-4 each. Keeping only the points that stood out of the noise
