@@ -3,18 +3,52 @@
 Each photo keeps its own source and frame correction (``caustic_fit.fit``'s
 ``SourceParams``); the wall's shape (ellipse axes and angle, or Fourier coefficients) is
 shared. The residuals are those of the source fit, stacked over the photos, with a prior
-row on the wall's mean radius (the caustic is nearly scale-free, the outline measures
-the size) and, for a Fourier wall, barrier rows that keep it convex.
-"""
+row on the wall's mean radius and, for a Fourier wall, barrier rows that keep it convex.
 
+The size: the caustic is scale-free (scale the wall and the source together and it
+scales with them), so the photos measure the wall's shape, not its size; the size is the
+cavity spec's (its mean radius), held by a tight prior. Each photo's frame scale is free
+instead: the similarity map takes its scale from the outline, and the outline's mean
+radius is off by 0.1% on the ellipse renders and by up to 1.2% on the Fourier ones (an
+ellipse fitted to a wall that is none). With the frame scale held, that error went into
+the wall: both axes of the ellipse came out 0.16-0.20% large, while the ridge points
+themselves lie within 1e-4 of their radius of the true caustics.
+
+The start: for an ellipse the outline's wall is close, and the stages (``STAGES``: a
+wide Cauchy scale, then the fit's own) take it from there. A Fourier wall of order 4 with
+deformations of 1% of R at each order has its curvature off by up to 20% in the outline's
+wall (orders 3 and 4 are not in an ellipse: rho = h + h'' weighs order k by k^2 - 1),
+which deforms every caustic; from there, the joint fit failed on most model-point cases,
+even from the true sources. So ``fit_cavity`` searches first: each photo's source at a
+wide Cauchy scale (``search_sources``), then orders 3 and 4 over a grid of walls ranked by
+their joint cost (``search_wall``), the sources again with the best wall, the grid again,
+and the stages from the best walls in turn. A fit that ends with a photo's caustics
+missing its ridges (``min_inliers``) is reported as not converged.
+"""
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 
 from caustic_fit.cavity import Ellipse, Fourier, Pose
 from caustic_fit.fit import (FitProblem, SourceParams, _cost, _sigma, _solve, _take,
-                             _verdict, data_rows, normalized, residuals)
+                             _verdict, cauchy, data_rows, distances, fit_source, normalized,
+                             residuals)
+
+# Frame flags of the joint fit (shift x, shift y, rotation, log scale): the scale is free
+# (the size is the spec's, see the module docstring); the rotation is held, as the wall's
+# angle (an ellipse's, or a Fourier wall's coefficients) carries it.
+JOINT_FRAME_FREE = (1.0, 1.0, 0.0, 1.0)
+# The default schedule (widen, euclid): a wide stage on Euclidean distances, then the
+# fit's own scale on projected ones, and a polish with the noise measured about the fit.
+STAGES = ((5.0, True), (1.0, False), (1.0, False))
+# The Cauchy scale (fraction of R) of the source searches (``search_sources``).
+SEARCH_SCALE = 0.1
+# The wall search's grid (``search_wall``): per Fourier order above 2, no deformation or
+# one of these amplitudes (fractions of the mean radius) at 8 phases.
+WALL_AMPLITUDES = (0.006, 0.012)
+WALL_PHASES = 8
 
 
 class CavityParams(eqx.Module):
@@ -36,7 +70,8 @@ class CavityProblem(eqx.Module):
 
     photos: FitProblem
     template: eqx.Module
-    size: jax.Array  # (2,) the wall's mean radius from the outline, and its sigma
+    size: jax.Array  # (2,) the wall's mean radius (the spec's), and its sigma
+    euclid: jax.Array  # () 1: the point rows are Euclidean distances, 0: projected
 
 
 def wall_of(shape, template):
@@ -58,9 +93,9 @@ def _joint_rows(params, problem, rows):
     """The wall, and the rows of every photo (``rows``: residuals or data_rows) with the
     prior row of the wall's size."""
     wall = wall_of(params.shape, problem.template)
-    per_photo = jax.vmap(lambda s, p: rows(s, p, wall))(params.sources, problem.photos)
-    # The size comes from the outline (the similarity map's scale): the caustic is nearly
-    # scale-free, and left to itself it moved both axes of an ellipse by 0.27% on renders.
+    per_photo = jax.vmap(lambda s, p: rows(s, p, wall, problem.euclid))(params.sources,
+                                                                         problem.photos)
+    # The size is the spec's (the template's mean radius): the caustic is scale-free.
     noise = jnp.mean(problem.photos.noise)
     size = noise * (wall.mean_radius() - problem.size[0]) / problem.size[1]
     return wall, [per_photo.reshape(-1), size[None]]
@@ -82,6 +117,22 @@ def cavity_data_rows(params, problem):
     return jnp.concatenate(_joint_rows(params, problem, data_rows)[1])
 
 
+@eqx.filter_jit
+def photo_stats(params, problem):
+    """Per photo (F,): the robust residual scale of its points about the joint fit, and
+    the fraction of its points within the Cauchy scale of the fitted caustics."""
+    wall = wall_of(params.shape, problem.template)
+
+    def one(source, photo):
+        d = distances(source, photo, wall, problem.euclid)[0]
+        r = cauchy(d, photo.robust_scale)
+        n = jnp.sum(photo.weight)
+        inside = jnp.sum(jnp.where(jnp.abs(d) <= photo.robust_scale, photo.weight, 0.0))
+        return jnp.sqrt(jnp.sum(r**2) / n), inside / n
+
+    return jax.vmap(one)(params.sources, problem.photos)
+
+
 def stack_problems(problems):
     """One batched FitProblem from several, the points padded with weight 0."""
     n = max(p.points.shape[0] for p in problems)
@@ -98,49 +149,245 @@ def stack_problems(problems):
     return eqx.combine(jax.tree_util.tree_map(lambda *a: jnp.stack(a), *arrays), static)
 
 
+@eqx.filter_jit
+def photo_costs(params, problem):
+    """(F,) each photo's robust cost (its rows' sum of squares) with the wall of ``params``."""
+    wall = wall_of(params.shape, problem.template)
+    rows = jax.vmap(lambda s, p: residuals(s, p, wall, problem.euclid))(params.sources,
+                                                                          problem.photos)
+    return jnp.sum(rows**2, axis=1)
+
+
+def search_sources(photos, wall, scale):
+    """Each photo's source and frame fitted again with ``wall`` held, by
+    ``fit.fit_source``'s multi-start at a Cauchy scale of ``scale`` (fraction of the
+    mean radius), its starts ranked at that scale too.
+
+    With a wall far off (the order-2 part of an order-4 wall: its curvature off by up to
+    20%), the model caustic is deformed everywhere and at the fit's own scale (1% of R)
+    only the parts that happen to match count: the source landed in a wrong basin (up to
+    160 degrees and 3 in inverse_distance off) in most photos of model-point cases. At
+    10% of R nearly every point counts and the deformations average out: the source came
+    within 10 degrees and 0.2 in inverse_distance in 3 of the 4 photos tried.
+    """
+    R = float(wall.mean_radius())
+    out = []
+    for p in photos:
+        points = np.asarray(p.points)[np.asarray(p.weight) > 0]
+        sigma = np.asarray(p.frame_sigma) / np.array([R, 1.0, 1.0])
+        r = fit_source(points, wall, p.bounces, samples=int(p.theta1.shape[0]),
+                       robust_scale=scale * R, coverage_weight=float(p.coverage_weight),
+                       frame_sigma=tuple(float(v) for v in sigma),
+                       score_scale=max(scale, 0.05))
+        out.append(r["params"])
+    return out
+
+
+def needs_search(template):
+    """Whether ``fit_cavity`` searches for its start by default (and ``estimate_photo``
+    fits the sources wide): a Fourier wall of order 3 or more, whose higher orders the
+    outline (an ellipse) does not see."""
+    return isinstance(template, Fourier) and template.c.shape[0] >= 2
+
+
+def _ring(radius, amplitudes, phases):
+    a = np.arange(phases) * 2 * np.pi / phases
+    return [(0.0, 0.0)] + [(f * radius * np.cos(t), f * radius * np.sin(t))
+                           for f in amplitudes for t in a]
+
+
+def _with_order(shapes, k, cs, order):
+    """``shapes`` (N, D) with order ``k``'s (c, s) set to ``cs``, for a wall of ``order``."""
+    out = np.array(shapes, float)
+    out[:, k - 1], out[:, order + k - 2] = cs
+    return out
+
+
+def _convex(shapes, order, samples=512):
+    """(N,) whether each Fourier shape vector has rho = h + h'' > 0 everywhere."""
+    theta = np.linspace(-np.pi, np.pi, samples, endpoint=False)
+    k = np.arange(2, order + 1)
+    cos, sin = np.cos(np.outer(k, theta)), np.sin(np.outer(k, theta))
+    c, s = shapes[:, 1:order], shapes[:, order:]
+    rho = shapes[:, :1] + ((1 - k**2) * c) @ cos + ((1 - k**2) * s) @ sin
+    return rho.min(axis=1) > 0
+
+
+@eqx.filter_jit
+def wall_scores(shapes, sources, problem):
+    """(N,) the joint robust cost of each wall shape (N, D) with the sources held."""
+    one = lambda shape: jnp.sum(photo_costs(CavityParams(shape, sources), problem))  # noqa: E731
+    return jax.lax.map(one, shapes, batch_size=16)
+
+
+def search_wall(template, sources, problem, amplitudes=WALL_AMPLITUDES, phases=WALL_PHASES):
+    """Fourier shape vectors ranked by their joint cost with the sources held, best first,
+    with their costs: the template's r0 and order 2 (the outline measures those), and for
+    orders 3 and 4 every pair of points of the grid (``_ring``); higher orders then one at
+    a time, each over the grid with the best so far.
+
+    The outline's wall has no orders above 2. On model points of order-4 walls with
+    deformations of 1% of R at each order, the stages from there ended worse than their
+    start in 2 of 2 cases even from the true sources (in 1 of 2 with ``distances``'
+    Euclidean rows in the wide stage); of the 81 walls of such a grid
+    (one amplitude) the outline's was ranked 73rd to 80th, while the grid point nearest
+    the truth was ranked 1st or 2nd (with the true sources or those of
+    ``search_sources``, at Cauchy scales of 10%, 3% and 1% of R alike).
+    """
+    order = int(template.c.shape[0]) + 1
+    base = np.asarray(shape_of(template), float)[None]
+    ring = _ring(float(template.mean_radius()), amplitudes, phases)
+    shapes = base
+    for k in range(3, min(order, 4) + 1):
+        shapes = np.concatenate([_with_order(shapes, k, cs, order) for cs in ring])
+    shapes = shapes[_convex(shapes, order)]
+    cost = np.asarray(wall_scores(jnp.asarray(shapes), sources, problem))
+    rank = np.argsort(np.where(np.isfinite(cost), cost, np.inf))
+    shapes, cost = shapes[rank], cost[rank]
+    for k in range(5, order + 1):
+        more = np.concatenate([_with_order(shapes[:1], k, cs, order) for cs in ring])
+        more = more[_convex(more, order)]
+        c = np.asarray(wall_scores(jnp.asarray(more), sources, problem))
+        rank = np.argsort(np.where(np.isfinite(c), c, np.inf))
+        shapes, cost = np.concatenate([more[rank], shapes[1:]]), np.concatenate([c[rank], cost[1:]])
+    return shapes, cost
+
+
 def fit_cavity(photos, template, sources, rtol=1e-6, atol=1e-8, max_steps=200,
-               widen=(5.0, 1.0), size_sigma=3e-4):
+               stages=STAGES, search="auto", search_scale=SEARCH_SCALE, template_search=True,
+               tries=3, size_sigma=1e-5, frame_free=JOINT_FRAME_FREE, min_inliers=0.5,
+               good_inliers=0.8):
     """Fit the wall's shape jointly over photos of one wall lit from different places.
 
     Arguments:
         photos: list of FitProblem, one per photo (``make_problem``; their wall is only
             the starting guess), each with the noise of its own source fit.
-        template: the starting wall (Ellipse or Fourier). Its centre is held (each
-            photo's frame correction carries it), and a Fourier wall's rotation too (its
-            coefficients carry it).
+        template: the starting wall (Ellipse or Fourier), with the wall's size (its mean
+            radius is the spec's). Its centre is held (each photo's frame correction
+            carries it), and a Fourier wall's rotation too (its coefficients carry it).
         sources: list of SourceParams, the per-photo starts (from ``fit_source``).
-        widen: the stages' Cauchy scales, as multiples of each photo's own: a wide first
-            stage smooths the nearest-point landscape while the wall is still far off.
+        stages: (widen, euclid) per stage: the Cauchy scale as a multiple of each photo's
+            own (a wide stage smooths the nearest-point landscape while the wall is still
+            far off) and whether the point rows are Euclidean distances (see
+            ``distances``). After each stage every photo's noise (the prior rows' weight
+            and the coverage rows' dead zone) is measured again about the fit.
+        search: whether to search for a start first (True, False, or "auto": for a
+            Fourier wall of order 3 or more, whose higher orders the outline does not
+            see): each photo's source again with the template held at the Cauchy scale
+            ``search_scale`` (fraction of R; ``search_sources``; per photo the better of
+            the two starts at the first stage's scale is kept), then the wall over a grid
+            of its higher orders (``search_wall``), and the stages from the best ``tries``
+            walls in turn until one ends with ``good_inliers`` of every photo's points on
+            its caustics (else the try of the least cost is kept); a try that ends with
+            some photo short of that gets that photo's source searched again with the
+            fitted wall, and runs once more.
+        template_search: whether the search starts by searching each photo's source with
+            the template (False where the sources come from such a search already, as
+            ``estimate_photo``'s do).
         size_sigma: prior sigma of the wall's mean radius about the template's, as a
-            fraction (the outline measures it to a few 1e-4).
+            fraction: the size is the spec's (the caustic does not measure it).
+        frame_free: the frame flags (``fit.FRAME_FREE`` order) of every photo in the
+            joint fit; by default the scale is free and the rotation held.
+        min_inliers: the least fraction of each photo's points within the Cauchy scale
+            of the fitted caustics for the fit to count as converged (estimate-source's
+            rule for "no caustic").
+        good_inliers: the fraction that ends the tries (a fit in the right basin has
+            0.9 and more on model points with 5% outliers, one in a wrong basin 0.3-0.6).
 
     Returns:
         dict with "wall" (the fitted wall), "shape", "shape_sigma" (same order as
-        ``shape_of``), "sources" (list of SourceParams), "sources_sigma", "converged",
-        "message", "cost", "start_cost", "steps". Not converged is reported, never raised.
+        ``shape_of``), "sources" (list of SourceParams), "sources_sigma", "noise" (per
+        photo, length units), "inliers" (per photo, the fraction), "converged",
+        "message", "cost", "start_cost", "steps", "tries" (the starts the stages ran
+        from). Not converged is reported, never raised.
     """
     if not isinstance(template, (Ellipse, Fourier)):
         raise ValueError("fit_cavity fits an Ellipse or a Fourier wall")
-    stacked = stack_problems([eqx.tree_at(lambda p: p.wall, p, template) for p in photos])
-    batched = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *sources)
-    params = y0 = CavityParams(shape_of(template), batched)
-    steps = 0
+    free = jnp.asarray(frame_free, float)
+    stacked = stack_problems([eqx.tree_at(lambda p: (p.wall, p.frame_free), p, (template, free))
+                              for p in photos])
+    stack = lambda s: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *s)  # noqa: E731
+    y0 = CavityParams(shape_of(template), stack(sources))
     radius = template.mean_radius()
-    for factor in widen:
-        problem = CavityProblem(eqx.tree_at(lambda p: p.robust_scale, stacked,
-                                            stacked.robust_scale * factor),
-                                template, jnp.stack([radius, size_sigma * radius]))
-        params, result, final, n = _solve(params, problem, cavity_residuals, jnp.asarray(rtol),
-                                          jnp.asarray(atol), max_steps)
-        steps += int(n)
-    start_cost = float(_cost(y0, problem, cavity_residuals))
-    sigma, _ = _sigma(params, problem, cavity_data_rows,
-                      jnp.sum(stacked.weight))
-    final = float(final)
+    size = jnp.stack([radius, size_sigma * radius])
+
+    def problem_at(factor, noise, euclid):
+        photos = eqx.tree_at(lambda p: (p.robust_scale, p.noise), stacked,
+                             (stacked.robust_scale * factor, noise))
+        return CavityProblem(photos, template, size, jnp.asarray(float(euclid)))
+
+    if search == "auto":
+        search = needs_search(template)
+    # Every photo's noise (the prior rows' weight, the coverage rows' dead zone) measured
+    # at the start, at the fit's own scale: the given problems carry their source fit's,
+    # which depends on the scale that fit ran at.
+    noise = photo_stats(y0, problem_at(stages[-1][0], stacked.noise, True))[0]
+    noise = jnp.maximum(noise, 1e-9 * radius)
+    starts = [y0]
+    first = problem_at(stages[0][0], noise, True)
+
+    def better_sources(y):
+        """``y`` with each photo's source searched again with y's wall where that costs
+        less at the first stage's scale."""
+        found = search_sources(photos, wall_of(y.shape, template), search_scale)
+        other = CavityParams(y.shape, stack(found))
+        better = np.asarray(photo_costs(other, first)) < np.asarray(photo_costs(y, first))
+        return CavityParams(y.shape, jax.tree_util.tree_map(
+            lambda a, b: jnp.where(better.reshape((-1,) + (1,) * (a.ndim - 1)), b, a),
+            y.sources, other.sources))
+
+    if search:
+        if template_search:
+            y0 = better_sources(y0)
+        if isinstance(template, Fourier):
+            # Sources and wall searched in turn: the sources with the template, the wall
+            # with those, the sources again with the best wall (a source in a wrong basin
+            # with the template can find the right one with a wall that is nearer), and
+            # the wall again with them.
+            shapes, _ = search_wall(template, y0.sources, first)
+            y0 = better_sources(CavityParams(jnp.asarray(shapes[0]), y0.sources))
+            shapes, _ = search_wall(template, y0.sources, first)
+            starts = [CavityParams(jnp.asarray(sh), y0.sources) for sh in shapes[:tries]]
+        else:
+            starts = [y0]
+
+    # The tries are compared by their cost in one problem (the fit's own scale, the first
+    # noise): each try's last stage has its own noise weights.
+    judge = problem_at(stages[-1][0], noise, stages[-1][1])
+    best, steps, tried = None, 0, 0
+
+    def run(start):
+        nonlocal best, steps, tried
+        out = _run_stages(start, problem_at, noise, stages, rtol, atol, max_steps, radius)
+        out["start_cost"] = float(_cost(start, out["problem"], cavity_residuals))
+        out["judged"] = float(_cost(out["params"], judge, cavity_residuals))
+        steps, tried = steps + out["steps"], tried + 1
+        if best is None or out["judged"] < best["judged"]:
+            best = out
+        return out["inliers"].min() >= good_inliers, out["params"]
+
+    for start in starts:
+        ok, end = run(start)
+        if not ok and search:
+            # A photo whose source stayed in a wrong basin while the others brought the
+            # wall near: its source searched again with the fitted wall.
+            ok, _ = run(better_sources(end))
+        if ok:
+            break
+    params, problem, final, start_cost = (best[k] for k in ("params", "problem", "cost",
+                                                            "start_cost"))
+    sigma, _ = _sigma(params, problem, cavity_data_rows, jnp.sum(stacked.weight))
     wall = wall_of(params.shape, template)
-    converged, message = _verdict(result, final, start_cost, (params, sigma))
+    converged, message = _verdict(best["result"], final, start_cost, (params, sigma))
     if converged and not float(wall.min_curvature_radius()[1]) > 0:
         converged, message = False, "the fitted wall is not convex"
+    inliers = best["inliers"]
+    if converged and inliers.min() < min_inliers:
+        # A joint fit stuck in a wrong basin ends "successfully" with caustics that miss
+        # most of a photo's ridges (on model points: 0.6-0.7 of R / 100 off, 20x the noise).
+        i = int(np.argmin(inliers))
+        converged, message = False, (f"the fitted caustics miss photo {i + 1}'s ridges: only "
+                                     f"{100 * inliers[i]:.0f}% of its points lie on them")
     n = len(photos)
     return {
         "wall": wall,
@@ -148,9 +395,71 @@ def fit_cavity(photos, template, sources, rtol=1e-6, atol=1e-8, max_steps=200,
         "shape_sigma": np.asarray(sigma.shape),
         "sources": [normalized(_take(params.sources, i)) for i in range(n)],
         "sources_sigma": [_take(sigma.sources, i) for i in range(n)],
+        "noise": best["noise"],
+        "inliers": inliers,
         "converged": converged,
         "message": message,
         "cost": final,
         "start_cost": start_cost,
         "steps": steps,
+        "tries": tried,
     }
+
+
+def _run_stages(params, problem_at, noise, stages, rtol, atol, max_steps, radius):
+    """The stages of ``fit_cavity`` from ``params``: a dict with "params", "problem" (the
+    last stage's), "result" (the first unsuccessful solver result, else successful),
+    "cost", "steps", "noise" and "inliers" (per photo, about the end)."""
+    steps, failed = 0, optx.RESULTS.successful
+    for factor, euclid in stages:
+        problem = problem_at(factor, noise, euclid)
+        params, result, final, n = _solve(params, problem, cavity_residuals, jnp.asarray(rtol),
+                                          jnp.asarray(atol), max_steps)
+        steps += int(n)
+        if result != optx.RESULTS.successful:
+            failed = result
+        noise, inliers = photo_stats(params, problem)
+        noise = jnp.maximum(noise, 1e-9 * radius)
+    return {"params": params, "problem": problem, "result": failed, "cost": float(final),
+            "steps": steps, "noise": np.asarray(noise), "inliers": np.asarray(inliers)}
+
+
+def estimate_photo(lum, wall, settings, family, order, bounces=None, outline=None,
+                   photo="photo"):
+    """``pipeline.estimate_cavity_photo`` (the same arguments and the ``PhotoFit``), with
+    the source fitted at the Cauchy scale ``SEARCH_SCALE`` (ranked at it too) where
+    ``fit_cavity`` searches (``needs_search``): with the outline's wall the caustics are
+    deformed everywhere, and at the fit's own scale the source lands in a wrong basin
+    and few points lie on its caustics (fourier-1 was dropped as "no caustic ridges found",
+    394 of 2000 points, under the 20% of fit-cavity's rule). Such a photo's problem gets
+    the fit's own scale back for the joint fit; the rule that its points lie on the fitted
+    caustics is then the joint fit's (``min_inliers``)."""
+    import copy
+
+    from caustic_fit import pipeline
+
+    if not (family == "fourier" and order >= 3):  # as needs_search
+        return pipeline.estimate_cavity_photo(lum, wall, settings, family, order, bounces,
+                                              outline, photo)
+    wide = copy.deepcopy(settings)
+    wide["robust"]["scale"] = SEARCH_SCALE
+    wide["starts"]["score_scale"] = max(SEARCH_SCALE, settings["starts"]["score_scale"])
+    pf = pipeline.estimate_cavity_photo(lum, wall, wide, family, order, bounces, outline, photo)
+    own = settings["robust"]["scale"] * float(pf.wall.mean_radius())
+    pf.fit["problem"] = eqx.tree_at(lambda p: p.robust_scale, pf.fit["problem"],
+                                    jnp.asarray(own))
+    return pf
+
+
+def fit_photos(fits, settings):
+    """The joint wall fit of fit-cavity over ``PhotoFit``-like objects (``.fit["problem"]``,
+    ``.fit["params"]`` of a converged source fit, ``.wall`` the outline's wall) from
+    ``estimate_photo``, from the first photo's outline wall, whose mean radius is the
+    spec's (``pipeline.outline_wall`` in the similarity map); ``settings`` is
+    ``pipeline.load_settings("fit-cavity")``."""
+    so = settings["solver"]
+    return fit_cavity([f.fit["problem"] for f in fits], fits[0].wall,
+                      [f.fit["params"] for f in fits], rtol=so["rtol"], atol=so["atol"],
+                      max_steps=so["max_steps"], template_search=False)
+
+

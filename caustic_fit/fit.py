@@ -124,10 +124,22 @@ def _curve(params, problem, wall, theta1):
                        params.to_data_frame(model.points, problem.frame_free))
 
 
-def distances(params, problem, wall=None):
+def distances(params, problem, wall=None, euclid=0.0):
     """Signed distances (P,) of the ridge points to the nearest drawn model caustic, and the
     coverage gaps (N M,): for each drawn model sample, how far its nearest ridge point is
-    beyond the dead zone of 3 noise widths (0 where it is not drawn)."""
+    beyond the dead zone of 3 noise widths (0 where it is not drawn).
+
+    The distance is the projection on the model curve's normal at the refined foot point;
+    with ``euclid`` 1 (a traced 0/1 is allowed) it is unsigned and Euclidean instead: to
+    the refined point or the nearest sample, whichever is nearer. Where the model is far
+    off, points lie near its cusps and the ends of its drawn runs, where the normal turns
+    with the slightest change of the parameters and the projection jumps (on model points
+    of a Fourier wall: 0.1 to 2 mm for 1e-4 mm in a coefficient, and LM stopped where it
+    started); the Euclidean distance is continuous there, but misses the foot along the
+    curve by a little, which the projection does not feel (near the fit it is the less
+    precise: 0.033% of R against 0.007%). ``caustic_fit.cavity_fit`` uses it while the
+    wall is far off; Gauss-Newton on |d| is Gauss-Newton on d, so the two agree near the fit.
+    """
     wall = problem.wall if wall is None else wall
     points = problem.points
     model = _curve(params, problem, wall, problem.theta1)
@@ -163,6 +175,12 @@ def distances(params, problem, wall=None):
     normal = safe_div(normal, jnp.sqrt(dot(normal, normal))[:, None])
     base = jnp.where(use[:, None], refined, model.points[k, j])
     distance = dot(points - base, normal)
+    if not (isinstance(euclid, float) and euclid == 0.0):
+        # The nearer of the refined point and the sample: a step that overshoots (a cusp,
+        # where the tangent vanishes) never lengthens the distance.
+        sample = model.points[k, j]
+        d2 = jnp.minimum(dot(points - base, points - base), dot(points - sample, points - sample))
+        distance = euclid * safe_sqrt(d2) + (1 - euclid) * distance
     distance = jnp.where(jnp.any(drawn), distance, 10 * problem.robust_scale)
     gap = safe_sqrt(jnp.sum((model.points.reshape(-1, 2) - points[closest]) ** 2, axis=-1))
     coverage = jnp.where(drawn, jnp.maximum(gap - 3 * problem.noise, 0.0), 0.0)
@@ -176,18 +194,19 @@ def prior_rows(params, problem):
     return problem.noise * frame / problem.frame_sigma[jnp.array([0, 0, 1, 2])]
 
 
-def residuals(params, problem, wall=None):
-    """Robust residuals: P point distances, N M coverage gaps, 4 frame priors."""
-    distance, coverage = distances(params, problem, wall)
+def residuals(params, problem, wall=None, euclid=0.0):
+    """Robust residuals: P point distances, N M coverage gaps, 4 frame priors (``euclid``
+    as in ``distances``)."""
+    distance, coverage = distances(params, problem, wall, euclid)
     c = problem.robust_scale
     return jnp.concatenate([cauchy(distance, c),
                             jnp.sqrt(problem.coverage_weight) * cauchy(coverage, c),
                             prior_rows(params, problem)])
 
 
-def data_rows(params, problem, wall=None):
+def data_rows(params, problem, wall=None, euclid=0.0):
     """The rows that are data (points and priors; not the coverage penalty)."""
-    distance, _ = distances(params, problem, wall)
+    distance, _ = distances(params, problem, wall, euclid)
     return jnp.concatenate([cauchy(distance, problem.robust_scale), prior_rows(params, problem)])
 
 

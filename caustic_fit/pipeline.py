@@ -564,10 +564,11 @@ def run_fit_cavity(args):
     wall, outline, camera = _common(args)
     family, order = parse_family(args.family)
     fits = {}
+    from caustic_fit import cavity_fit
 
     def work(photo):
-        pf = estimate_cavity_photo(_read(photo, args, camera), wall, settings, family, order,
-                                   args.bounces, outline, photo)
+        pf = cavity_fit.estimate_photo(_read(photo, args, camera), wall, settings, family,
+                                       order, args.bounces, outline, photo)
         fits[photo] = pf
         return pf.doc
 
@@ -577,7 +578,7 @@ def run_fit_cavity(args):
         if code == 2:  # every photo was bad input, each already reported on its own line
             return code
         raise RunError("no photo gave a converged source fit: nothing to fit the wall to")
-    res = fit_cavity_photos(good, settings)
+    res = cavity_fit.fit_photos(good, settings)
     doc = finite_or_null(cavity_doc(res, good, docs))
     _write(args, doc)
     if args.json != "-":
@@ -604,22 +605,6 @@ def estimate_cavity_photo(lum, wall, settings, family, order, bounces=None, outl
                           reflectivity=False)
 
 
-def fit_cavity_photos(fits, settings):
-    """The joint wall fit over ``PhotoFit``s (each with its converged source fit), from the
-    first photo's outline wall. The frames' scale and rotation are held: the scale comes
-    from the spec (the caustic is scale-free, so the wall's size and a frame scale would be
-    one unknown) and the wall's own angle carries the rotation."""
-    import equinox as eqx
-
-    from caustic_fit.cavity_fit import fit_cavity
-
-    problems = [eqx.tree_at(lambda p: p.frame_free, f.fit["problem"],
-                            f.fit["problem"].frame_free.at[2:].set(0.0)) for f in fits]
-    so = settings["solver"]
-    return fit_cavity(problems, fits[0].wall, [f.fit["params"] for f in fits],
-                      rtol=so["rtol"], atol=so["atol"], max_steps=so["max_steps"])
-
-
 def cavity_doc(res, fits, docs):
     pmap = fits[0].plane_map
     theta, h = support_px(res["wall"], pmap)
@@ -634,7 +619,8 @@ def cavity_doc(res, fits, docs):
             "photos": docs,
             "fit": {"converged": res["converged"], "cost": res["cost"],
                     "start_cost": res["start_cost"], "steps": res["steps"],
-                    "photos": len(fits), "message": res["message"] or "converged"}}
+                    "photos": len(fits), "starts": res["tries"],
+                    "inliers": [round(float(v), 4) for v in res["inliers"]], "message": res["message"] or "converged"}}
 
 
 def run_roundtrip(args):
