@@ -1,7 +1,8 @@
 """Benchmark: the outline of the caustic plane on top-down renders against the truth.
 
 Renders every round-trip scene (model/scenes/roundtrip/), the demo, outside-lamp and sun
-scenes (6e6 rays each: the outline needs no more), finds the outline as ``caustic-fit
+scenes (with the rays each scene asks for, as the round trips render them; ``--rays N``
+renders all with N), finds the outline as ``caustic-fit
 ridges`` does (``outline.find_outline``) and prints the centre's and the axes' errors
 against the sidecar's plane ellipse, and the worst of each (issue 4's targets: centre
 within 0.3 px, axes within 0.2%).
@@ -19,7 +20,7 @@ from caustic_fit.imageio import to_luminance
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--rays", type=int, default=6_000_000)
+    ap.add_argument("--rays", type=int, default=None)
     args = ap.parse_args()
     names = ["roundtrip/" + p.stem for p in
              sorted((io.data_dir("model") / "scenes" / "roundtrip").glob("*.toml"))]

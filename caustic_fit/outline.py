@@ -492,7 +492,10 @@ def refine(lum, ell, half_px=None, n=720):
     step = 0.25
     t = np.arange(-half, half + step / 2, step)
     q = p[:, None, :] + t[None, :, None] * nrm[:, None, :]
-    prof = _blurred_profiles(np.asarray(lum, np.float32), q, 0.7)
+    # A 1 px blur: on a dim floor edge (interior-04's far side, 0.02 of full scale) the
+    # steepest point of a 0.7 px blur wandered with the noise (centre 0.30 px off against
+    # 0.09 px; bench_outline); a blurred step's steepest point stays where it was.
+    prof = _blurred_profiles(np.asarray(lum, np.float32), q, 1.0)
     d = np.abs(np.gradient(prof, step, axis=1))
     k = np.clip(np.argmax(d, axis=1), 1, len(t) - 2)
     rows = np.arange(n)
