@@ -18,6 +18,7 @@ import tomllib
 from pathlib import Path
 
 import cv2
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -154,12 +155,24 @@ def measure(lum, wall, settings, outline=None, similarity=False, camera=None):
 def source_position(params, wall, cov):
     """(x, y) of the source in the wall's frame and its 2 x 2 covariance; None for
     parallel light (inverse_distance 0)."""
-    flat, unravel = jax.flatten_util.ravel_pytree(params)
     if float(params.inverse_distance) <= 0:
         return None, None
+    xy, J = (np.asarray(v) for v in _position_jacobian(params, wall))
+    return xy, J @ cov @ J.T
+
+
+@eqx.filter_jit
+def _position_jacobian(params, wall):
+    # jitted: op by op, each array operation of the source and its Jacobian is a compile
+    # (or a cache lookup) of its own in a new process, tens of milliseconds in all
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
     where = lambda v: unravel(v).source(wall).position  # noqa: E731
-    J = np.asarray(jax.jacfwd(where)(flat))
-    return np.asarray(where(flat)), J @ cov @ J.T
+    return where(flat), jax.jacfwd(where)(flat)
+
+
+@eqx.filter_jit
+def _source_of(params, wall):
+    return params.source(wall)  # jitted, as _position_jacobian
 
 
 @jax.jit
@@ -285,7 +298,7 @@ def _reflectivity(lum, pmap, wall, res, bounces, r, ellipse, problem):
 
     params = res["params"]
     to_image = lambda xy: _data_frame_px(params, problem, pmap, xy)  # noqa: E731
-    out = estimate_reflectivity(lum, to_image, wall, params.source(wall), bounces,
+    out = estimate_reflectivity(lum, to_image, wall, _source_of(params, wall), bounces,
                                 psf_sigma_px=float(np.median(r.sigma)),
                                 wall_band_px=wall_band_px(ellipse))
     return {"value": out["value"], "sigma": out["sigma"], "bounces_used": out["bounces_used"],

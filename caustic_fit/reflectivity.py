@@ -164,7 +164,17 @@ def geometry(wall, source, bounces, samples=2048):
     return theta, g
 
 
-def focusing(g, source, wall):
+@eqx.filter_jit
+def _wall_facts(wall, source, wall_theta):
+    """The mean radius, whether the (finite) source lies inside the wall, and the wall's
+    points at ``wall_theta``, in one compiled call: op by op, each array operation is a
+    compile (or a cache lookup) of its own in a new process (half a second in all)."""
+    R = wall.mean_radius()
+    inside = wall.signed_distance(source.position) >= -1e-9 * R
+    return R, inside, wall.point(wall_theta)
+
+
+def focusing(g, source, wall, inside=None):
     """The 2D part of the fold amplitude and the path lengths, per bounce and ray.
 
     Returns dict of numpy arrays: ``f2d`` (N, M) sqrt(2) |dphi/dtheta| / sqrt(|beta'| |s'|)
@@ -173,7 +183,8 @@ def focusing(g, source, wall):
     caustic point; ``ell1`` (M,) that to the first hit; ``ell_in`` (M,) from a lamp to
     where its ray crosses the footprint inwards (0 inside, the entry for the sun);
     ``lit_normal`` (N, M, 2) the unit normal toward the lit side (mm frame); ``rho``
-    (N, M) the caustic's radius of curvature (mm).
+    (N, M) the caustic's radius of curvature (mm). ``inside``: whether the lamp lies
+    inside the wall (None: computed here).
     """
     dC, r, dr = g["dpoints"], g["directions"], g["ddirections"]
     beta1 = r[..., 0] * dr[..., 1] - r[..., 1] * dr[..., 0]  # d(ray angle)/d theta1
@@ -187,7 +198,8 @@ def focusing(g, source, wall):
         S = xyw[:2] / xyw[2]
         ell1 = np.hypot(*(g["x1"] - S).T)
         dphi = across / np.maximum(ell1, 1e-300)
-        inside = float(wall.signed_distance(jnp.asarray(S))) >= -1e-9 * float(wall.mean_radius())
+        if inside is None:
+            inside = bool(_wall_facts(wall, source, jnp.zeros(1))[1])
         ell_in = np.zeros_like(ell1) if inside else ell1 - g["back"]
     before = np.concatenate([np.zeros((1,) + ell1.shape), np.cumsum(g["chord"], 0)[:-1]])
     ell = ell1 + before + g["lam"]
@@ -460,14 +472,14 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
         out["reason"] = "only one bounce order is visible (the model has one bounce)"
         return out
     Hh, Ww = lum.shape
-    R = float(wall.mean_radius())
+    wt = np.linspace(-np.pi, np.pi, 720, endpoint=False)
+    R, inside, wall_points = _wall_facts(wall, source, jnp.asarray(wt))
+    R = float(R)
     parallel = bool(np.asarray(source.xyw)[2] == 0)
-    inside = True
-    if not parallel:
-        inside = float(wall.signed_distance(source.position)) >= -1e-9 * R
+    inside = parallel or bool(inside)
 
     theta, g = geometry(wall, source, bounces, samples)
-    F = focusing(g, source, wall)
+    F = focusing(g, source, wall, inside)
     N, M = g["drawn"].shape
     pts, r_dir, nl = g["points"], g["directions"], F["lit_normal"]
     px, (Jr, Jn) = _to_pixels(to_image, pts, np.stack([r_dir, nl], -2), R)
@@ -478,8 +490,7 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, *, psf_sigma_px=
     rho_px = F["rho"] * s_n
 
     # wall outline in pixels, the band left out
-    wt = np.linspace(-np.pi, np.pi, 720, endpoint=False)
-    wall_px = np.asarray(to_image(np.asarray(wall.point(jnp.asarray(wt)))), float)
+    wall_px = np.asarray(to_image(np.asarray(wall_points)), float)
     (_, _), (ea, eb), _ = cv2.fitEllipse(wall_px.astype(np.float32))
     band = max(5.0, 0.03 * min(ea, eb) / 2) if wall_band_px is None else float(wall_band_px)
     contour = wall_px.astype(np.float32).reshape(-1, 1, 2)
