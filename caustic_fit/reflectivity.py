@@ -112,6 +112,7 @@ from scipy.spatial import cKDTree
 
 from caustic_fit import caustic as model
 from caustic_fit.numerics import safe_normalize
+from caustic_fit.persistent import persistent
 from caustic_fit.ridges import caustic_profile
 
 _CHUNK = model.CHUNK  # the model runs a batch of at most this many rays unsharded
@@ -127,7 +128,7 @@ _BOUNCE_AXIS = ("points", "dpoints", "directions", "ddirections", "hits", "chord
 # ---------------------------------------------------------------------------------------
 
 
-@eqx.filter_jit
+@persistent
 def _jets(wall, source, theta1, bounces):
     """The caustic and its theta1-derivatives (forward mode) for one chunk of rays."""
 
