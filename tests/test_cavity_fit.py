@@ -113,3 +113,37 @@ def test_fit_cavity_recovers_a_fourier_wall_from_two_sources():
     assert np.all(res["inliers"] > 0.95)  # the caustics pass through the points
     assert abs(float(np.expm1(res["sources"][1].log_scale)) + 0.005) < 5e-4  # in the frame
     assert np.all(res["shape_sigma"] > 0) and np.all(np.isfinite(res["shape_sigma"]))
+
+
+@pytest.mark.slow  # about two minutes on 2 cores: two renders, two source fits, the joint fit
+def test_fit_cavity_command_recovers_an_ellipse_from_two_renders(tmp_path, capsys):
+    """``caustic-fit fit-cavity`` end to end on the two renders of model/scenes/cavity/
+    (an ellipse a = 44, b = 36 mm at 25 deg, the lamp in two places), given a circle of the
+    ellipse's mean radius (the size) and the family: the axes within the acceptance's
+    0.2% of the scene files' values, the angle within 0.1 deg, and the JSON's support
+    function in pixels agreeing with the true ellipse's (8 px/mm) within 0.2% of R."""
+    import json
+
+    from caustic_fit import render
+    from caustic_fit.cli import main
+
+    photos = []
+    for name in ("ellipse-1", "ellipse-2"):
+        scene = render.load_scene(render.scene_path(f"cavity/{name}"))
+        photos.append(tmp_path / f"{name}.png")
+        render.write_image(photos[-1], render.render(scene).image, scene)
+    truth = scene.wall
+    out = tmp_path / "wall.json"
+    code = main(["fit-cavity", *map(str, photos), "--cavity", f"circle:radius={float(truth.mean_radius())}",
+                 "--family", "ellipse", "--json", str(out)])
+    capsys.readouterr()
+    assert code == 0
+    doc = json.loads(out.read_text())
+    assert doc["fit"]["converged"] and doc["fit"]["photos"] == 2
+    wall = doc["cavity"]
+    assert abs(wall["a"] / float(truth.a) - 1) < 2e-3 and abs(wall["b"] / float(truth.b) - 1) < 2e-3
+    assert abs((wall["angle_deg"] - np.degrees(float(truth.pose.rotation)) + 90) % 180 - 90) < 0.1
+    theta = np.radians(doc["support_px"]["theta_deg"])
+    true_h = np.asarray(truth.support(theta)) * float(scene.camera.scale)
+    R_px = float(truth.mean_radius()) * float(scene.camera.scale)
+    assert np.max(np.abs(np.asarray(doc["support_px"]["h"]) - true_h)) < 2e-3 * R_px
