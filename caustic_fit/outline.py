@@ -701,6 +701,66 @@ def circle_poses(ellipse, K, radius):
     return out
 
 
+def _circle_image(K, centre, up, radius, n=360):
+    """The ``ImageEllipse`` of a 3D circle (camera coordinates; ``up`` its plane's unit
+    normal), through ``n`` of its points projected by K (a projected circle is a conic, so
+    the direct fit is exact)."""
+    a = np.cross(up, [1.0, 0.0, 0.0])
+    if np.linalg.norm(a) < 1e-6:
+        a = np.cross(up, [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(up, a)
+    th = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    X = centre[None] + radius * (np.cos(th)[:, None] * a + np.sin(th)[:, None] * b)
+    p = X @ np.asarray(K, float).T
+    return ImageEllipse.from_cv(cv2.fitEllipseDirect((p[:, :2] / p[:, 2:]).astype(np.float32)))
+
+
+def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3):
+    """The floor's outline in an oblique view with a calibrated camera: the rim band's
+    inner edge (the top of the wall's inner surface, a circle of the wall's radius) moved
+    down a straight wall, at the depth whose image the edges support best.
+
+    The floor's edge is half hidden behind the near wall and faint where the rim's
+    shadow falls, so it is often not among the RANSAC candidates (the 32-degree oblique
+    render: the rim's inner edge was picked at 6e6 rays, a caustic's ellipse at 3e7). The
+    top circle's pose (``circle_poses``: two solutions) leaves one unknown, the depth;
+    on that render the edge coverage over depth peaks at the wall's height (40 mm: 0.49,
+    elsewhere below 0.2), and the predicted outline lies within a pixel of the truth.
+
+    Arguments:
+        lum: (H, W) float32 luminance (undistorted). rim: the rim's ``ImageEllipse``.
+        wall: a ``Circle`` (its radius). K: (3, 3) intrinsics.
+        depths: depths to try (length units; default 0.1 R to 3 R).
+        min_coverage: the least edge coverage (``_batch_score``) to accept.
+
+    Returns:
+        (floor, top): ``ImageEllipse``s, the floor's outline refined to subpixel accuracy
+        and the rim band's inner edge; (None, None) where no depth has the coverage.
+    """
+    R = float(wall.mean_radius())
+    top = inner_band_edge(lum, rim)
+    if top is None:
+        return None, None
+    top = refine(lum, top)
+    depths = np.linspace(0.1 * R, 3 * R, 146) if depths is None else np.asarray(depths, float)
+    pts, grad, _ = _edges(lum)
+    _DENSITY[0] = 1.0  # every edge point is scored (no subsample)
+    best = (0.0, None)
+    for up, centre in circle_poses(top, np.asarray(K, float), R):
+        ells = [_circle_image(K, centre - h * up, up, R) for h in depths]
+        params = [np.array(v, float) for v in zip(*[
+            (e.center[0], e.center[1], e.axes[0], e.axes[1], math.radians(e.angle_deg))
+            for e in ells])]
+        score = _batch_score(params, pts, grad, tol)
+        i = int(np.argmax(score))
+        if score[i] > best[0]:
+            best = (float(score[i]), ells[i])
+    if best[0] < min_coverage:
+        return None, None
+    return refine(lum, best[1]), top
+
+
 def _pose_homography(K, up, centre, origin):
     """H = K [r1 r2 t] of a plane pose: r1 the camera's x axis projected onto the plane
     (cavity x parallel to the image rows, +u), r2 = up x r1 (cavity y), t the cavity

@@ -785,6 +785,10 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None, **opti
                                                rim.center[1] - outline.center[1])
     oblique = shift > max(1.0, 0.005 * a) or (type(wall).__name__ == "Circle" and b < 0.98 * a)
     if camera is not None and oblique:
+        if rim is not None and type(wall).__name__ == "Circle":
+            # The floor predicted from the rim's pose: the candidates often miss it.
+            floor, _ = ol.floor_below_rim(lum, rim, wall, camera.K)
+            outline = floor or outline
         pmap = ol.plane_homography(outline, wall, camera.K, rim)
     else:
         pmap = ol.plane_map(outline, wall)

@@ -118,3 +118,25 @@ def test_photo_ridges_maps_an_oblique_view_by_its_homography(oblique_render):
     _, affine, _ = photo_ridges(lum, scene.wall)
     assert affine.kind == "affine"
     assert errors(affine, doc["camera"]["plane_homography"], 40.0)[0] > 5.0
+
+
+def test_photo_ridges_predicts_a_floor_the_candidates_miss():
+    """The same oblique cup rendered with 6e6 rays: the floor's edge (half hidden behind
+    the near wall) is not among the RANSAC candidates, and the outline finder alone takes
+    the rim band's inner edge (62 px above the floor; the homography from it was 70 px
+    off). With the camera, ``photo_ridges`` predicts the floor from the rim's pose
+    (``outline.floor_below_rim``): its centre within 1 px of the sidecar's, and the
+    homography within 1 px over the plane's disc, as from the found floor above."""
+    from caustic_fit.camera import Camera
+    from caustic_fit.ridges import photo_ridges
+
+    scene = oblique_scene(32.0)
+    res = render.render(scene, rays=6_000_000)
+    lum, doc = to_luminance(res.image, gamma=scene.sensor["gamma"]), truth.sidecar(scene, res)
+    t = ellipse(doc["outline"]["plane"]["ellipse"])
+    alone, _ = outline.find_outlines(lum)
+    assert np.hypot(*np.subtract(alone.center, t.center)) > 10  # what the finder gives
+    cam = Camera(np.array(doc["camera"]["K"]), np.zeros(5), lum.shape[::-1])
+    found, pmap, _ = photo_ridges(lum, scene.wall, camera=cam)
+    assert np.hypot(*np.subtract(found.center, t.center)) < 1.0
+    assert errors(pmap, doc["camera"]["plane_homography"], 40.0)[0] < 1.0
