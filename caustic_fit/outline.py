@@ -723,8 +723,8 @@ def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3):
 
     The floor's edge is half hidden behind the near wall and faint where the rim's
     shadow falls, so it is often not among the RANSAC candidates (the 32-degree oblique
-    render: the rim's inner edge was picked at 6e6 rays, a caustic's ellipse at 3e7). The
-    top circle's pose (``circle_poses``: two solutions) leaves one unknown, the depth;
+    render: the rim's inner edge was picked at 6e6 rays, a smaller wrong ellipse at 3e7).
+    The top circle's pose (``circle_poses``: two solutions) leaves one unknown, the depth;
     on that render the edge coverage over depth peaks at the wall's height (40 mm: 0.49,
     elsewhere below 0.2), and the predicted outline lies within a pixel of the truth.
 
