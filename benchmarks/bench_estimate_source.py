@@ -4,7 +4,9 @@ Renders model/scenes/demo.toml once, then runs the estimate-source stages in a f
 process twice: first with an empty JAX compilation cache (cold: tracing and compiling
 included), then with the cache the first run filled (warm: a new process, as a user's
 second call). Prints each stage's wall time and the total (targets: <= 20 s cold,
-<= 3 s warm).
+<= 3 s warm), and then, in another fresh process, how long loading each of the kept
+traces' executables from the compilation cache takes (XLA deserializing it: a warm run
+pays this once per function).
 """
 
 import json
@@ -36,6 +38,21 @@ print(json.dumps({"import": t1 - t0, "read": t2 - t1, "outline+ridges": t3 - t2,
                   "converged": res["converged"], "points": len(points)}))
 """
 
+LOAD = r"""
+import json, sys, time
+from pathlib import Path
+import jax
+import caustic_fit  # noqa: F401 (x64 and the cache folder)
+out = []
+for path in Path(sys.argv[1]).glob("*.bin"):
+    exported = jax.export.deserialize(bytearray(path.read_bytes()))
+    lowered = jax.jit(exported.call).lower(*exported.in_avals)
+    t = time.perf_counter()
+    lowered.compile()
+    out.append(time.perf_counter() - t)
+print(json.dumps(sorted(out, reverse=True)))
+"""
+
 
 def main():
     from caustic_fit import render
@@ -53,6 +70,11 @@ def main():
                                ("import", "read", "outline+ridges", "fit", "reflectivity"))
             print(f"{label}: total {t['total']:.2f} s ({stages}); {t['points']} points, "
                   f"converged {t['converged']} (targets: cold <= 20 s, warm <= 3 s)")
+        out = subprocess.run([sys.executable, "-c", LOAD, str(Path(tmp) / "cache" / "exports")],
+                             env=env, capture_output=True, text=True, check=True).stdout
+        loads = json.loads(out.strip().splitlines()[-1])
+        print("loading the kept functions' executables from the cache (warm): "
+              + ", ".join(f"{v:.2f} s" for v in loads))
 
 
 if __name__ == "__main__":

@@ -89,12 +89,17 @@ def shape_of(wall):
     return jnp.concatenate([wall.r0[None], wall.c, wall.s])
 
 
-def _joint_rows(params, problem, rows):
-    """The wall, and the rows of every photo (``rows``: residuals or data_rows) with the
-    prior row of the wall's size."""
+def _per_photo(params, problem, rows):
+    """The wall, and the rows (F, Q) of every photo (``rows``: residuals or data_rows)."""
     wall = wall_of(params.shape, problem.template)
-    per_photo = jax.vmap(lambda s, p: rows(s, p, wall, problem.euclid))(params.sources,
-                                                                         problem.photos)
+    return wall, jax.vmap(lambda s, p: rows(s, p, wall, problem.euclid))(params.sources,
+                                                                          problem.photos)
+
+
+def _joint_rows(params, problem, rows):
+    """The wall, and the rows of every photo (``_per_photo``) with the prior row of the
+    wall's size."""
+    wall, per_photo = _per_photo(params, problem, rows)
     # The size is the spec's (the template's mean radius): the caustic is scale-free.
     noise = jnp.mean(problem.photos.noise)
     size = noise * (wall.mean_radius() - problem.size[0]) / problem.size[1]
@@ -152,10 +157,7 @@ def stack_problems(problems):
 @eqx.filter_jit
 def photo_costs(params, problem):
     """(F,) each photo's robust cost (its rows' sum of squares) with the wall of ``params``."""
-    wall = wall_of(params.shape, problem.template)
-    rows = jax.vmap(lambda s, p: residuals(s, p, wall, problem.euclid))(params.sources,
-                                                                          problem.photos)
-    return jnp.sum(rows**2, axis=1)
+    return jnp.sum(_per_photo(params, problem, residuals)[1] ** 2, axis=1)
 
 
 def search_sources(photos, wall, scale):
@@ -183,11 +185,11 @@ def search_sources(photos, wall, scale):
     return out
 
 
-def needs_search(template):
+def needs_search(family, order):
     """Whether ``fit_cavity`` searches for its start by default (and ``estimate_photo``
-    fits the sources wide): a Fourier wall of order 3 or more, whose higher orders the
-    outline (an ellipse) does not see."""
-    return isinstance(template, Fourier) and template.c.shape[0] >= 2
+    fits the sources wide): a Fourier wall (``family`` "fourier") of ``order`` 3 or more,
+    whose higher orders the outline (an ellipse) does not see."""
+    return family == "fourier" and order >= 3
 
 
 def _ring(radius, amplitudes, phases):
@@ -221,8 +223,8 @@ def wall_scores(shapes, sources, problem):
 
 
 def search_wall(template, sources, problem, amplitudes=WALL_AMPLITUDES, phases=WALL_PHASES):
-    """Fourier shape vectors ranked by their joint cost with the sources held, best first,
-    with their costs: the template's r0 and order 2 (the outline measures those), and for
+    """Fourier shape vectors (N, D) ranked by their joint cost with the sources held, best
+    first: the template's r0 and order 2 (the outline measures those), and for
     orders 3 and 4 every pair of points of the grid (``_ring``); higher orders then one at
     a time, each over the grid with the best so far.
 
@@ -235,22 +237,21 @@ def search_wall(template, sources, problem, amplitudes=WALL_AMPLITUDES, phases=W
     ``search_sources``, at Cauchy scales of 10%, 3% and 1% of R alike).
     """
     order = int(template.c.shape[0]) + 1
-    base = np.asarray(shape_of(template), float)[None]
     ring = _ring(float(template.mean_radius()), amplitudes, phases)
-    shapes = base
+
+    def ranked(shapes):
+        shapes = shapes[_convex(shapes, order)]
+        cost = np.asarray(wall_scores(jnp.asarray(shapes), sources, problem))
+        return shapes[np.argsort(np.where(np.isfinite(cost), cost, np.inf))]
+
+    shapes = np.asarray(shape_of(template), float)[None]
     for k in range(3, min(order, 4) + 1):
         shapes = np.concatenate([_with_order(shapes, k, cs, order) for cs in ring])
-    shapes = shapes[_convex(shapes, order)]
-    cost = np.asarray(wall_scores(jnp.asarray(shapes), sources, problem))
-    rank = np.argsort(np.where(np.isfinite(cost), cost, np.inf))
-    shapes, cost = shapes[rank], cost[rank]
+    shapes = ranked(shapes)
     for k in range(5, order + 1):
         more = np.concatenate([_with_order(shapes[:1], k, cs, order) for cs in ring])
-        more = more[_convex(more, order)]
-        c = np.asarray(wall_scores(jnp.asarray(more), sources, problem))
-        rank = np.argsort(np.where(np.isfinite(c), c, np.inf))
-        shapes, cost = np.concatenate([more[rank], shapes[1:]]), np.concatenate([c[rank], cost[1:]])
-    return shapes, cost
+        shapes = np.concatenate([ranked(more), shapes[1:]])
+    return shapes
 
 
 def fit_cavity(photos, template, sources, rtol=1e-6, atol=1e-8, max_steps=200,
@@ -317,7 +318,8 @@ def fit_cavity(photos, template, sources, rtol=1e-6, atol=1e-8, max_steps=200,
         return CavityProblem(photos, template, size, jnp.asarray(float(euclid)))
 
     if search == "auto":
-        search = needs_search(template)
+        search = isinstance(template, Fourier) and needs_search("fourier",
+                                                                template.c.shape[0] + 1)
     # Every photo's noise (the prior rows' weight, the coverage rows' dead zone) measured
     # at the start, at the fit's own scale: the given problems carry their source fit's,
     # which depends on the scale that fit ran at.
@@ -344,9 +346,9 @@ def fit_cavity(photos, template, sources, rtol=1e-6, atol=1e-8, max_steps=200,
             # with those, the sources again with the best wall (a source in a wrong basin
             # with the template can find the right one with a wall that is nearer), and
             # the wall again with them.
-            shapes, _ = search_wall(template, y0.sources, first)
+            shapes = search_wall(template, y0.sources, first)
             y0 = better_sources(CavityParams(jnp.asarray(shapes[0]), y0.sources))
-            shapes, _ = search_wall(template, y0.sources, first)
+            shapes = search_wall(template, y0.sources, first)
             starts = [CavityParams(jnp.asarray(sh), y0.sources) for sh in shapes[:tries]]
         else:
             starts = [y0]
@@ -438,7 +440,7 @@ def estimate_photo(lum, wall, settings, family, order, bounces=None, outline=Non
 
     from caustic_fit import pipeline
 
-    if not (family == "fourier" and order >= 3):  # as needs_search
+    if not needs_search(family, order):
         return pipeline.estimate_cavity_photo(lum, wall, settings, family, order, bounces,
                                               outline, photo)
     wide = copy.deepcopy(settings)

@@ -633,7 +633,8 @@ def cavity_doc(res, fits, docs):
             "fit": {"converged": res["converged"], "cost": res["cost"],
                     "start_cost": res["start_cost"], "steps": res["steps"],
                     "photos": len(fits), "starts": res["tries"],
-                    "inliers": [round(float(v), 4) for v in res["inliers"]], "message": res["message"] or "converged"}}
+                    "inliers": [round(float(v), 4) for v in res["inliers"]],
+                    "message": res["message"] or "converged"}}
 
 
 def run_roundtrip(args):

@@ -783,9 +783,10 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None, **opti
     # flattened by more than 2% (a top-down view is round to the outline's 0.2%).
     shift = 0.0 if rim is None else math.hypot(rim.center[0] - outline.center[0],
                                                rim.center[1] - outline.center[1])
-    oblique = shift > max(1.0, 0.005 * a) or (type(wall).__name__ == "Circle" and b < 0.98 * a)
+    round_wall = type(wall).__name__ == "Circle"
+    oblique = shift > max(1.0, 0.005 * a) or (round_wall and b < 0.98 * a)
     if camera is not None and oblique:
-        if rim is not None and type(wall).__name__ == "Circle":
+        if rim is not None and round_wall:
             # The floor predicted from the rim's pose: the candidates often miss it.
             floor, _ = ol.floor_below_rim(lum, rim, wall, camera.K)
             outline = floor or outline

@@ -100,7 +100,7 @@ def test_fit_cavity_recovers_a_fourier_wall_from_two_sources():
     (degrees, and 0.1-0.2 in inverse_distance), and the joint fit from there alone went
     wrong on most such walls. With its search (sources at a wide scale, a grid over orders
     3 and 4) it must bring the support function's RMS error under the acceptance's 0.1%
-    of R (it reaches 0.0014%), well below the start's, and the second photo's frame must
+    of R, well below the start's, and the second photo's frame must
     take up its 0.5% scale error."""
     truth = cf.Fourier(40.0, [0.3, 0.25, -0.2], [-0.2, 0.2, 0.3])
     start = cf.Fourier(40.0, [0.3, 0.0, 0.0], [-0.2, 0.0, 0.0])
@@ -134,14 +134,16 @@ def test_fit_cavity_command_recovers_an_ellipse_from_two_renders(tmp_path, capsy
         render.write_image(photos[-1], render.render(scene).image, scene)
     truth = scene.wall
     out = tmp_path / "wall.json"
-    code = main(["fit-cavity", *map(str, photos), "--cavity", f"circle:radius={float(truth.mean_radius())}",
+    code = main(["fit-cavity", *map(str, photos),
+                 "--cavity", f"circle:radius={float(truth.mean_radius())}",
                  "--family", "ellipse", "--json", str(out)])
     capsys.readouterr()
     assert code == 0
     doc = json.loads(out.read_text())
     assert doc["fit"]["converged"] and doc["fit"]["photos"] == 2
     wall = doc["cavity"]
-    assert abs(wall["a"] / float(truth.a) - 1) < 2e-3 and abs(wall["b"] / float(truth.b) - 1) < 2e-3
+    assert abs(wall["a"] / float(truth.a) - 1) < 2e-3
+    assert abs(wall["b"] / float(truth.b) - 1) < 2e-3
     assert abs((wall["angle_deg"] - np.degrees(float(truth.pose.rotation)) + 90) % 180 - 90) < 0.1
     theta = np.radians(doc["support_px"]["theta_deg"])
     true_h = np.asarray(truth.support(theta)) * float(scene.camera.scale)
