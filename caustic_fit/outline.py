@@ -31,6 +31,12 @@ curve; its image is (close to) an ellipse. ``find_outline`` finds it robustly:
 4. Subpixel refinement on the full image: along 720 normals the strongest gradient within
    a few px, a parabola through it, and a least-squares ellipse with outlier rejection.
 
+Where the pick is a caustic's bright arc (``bright_arc``: the profile peaks above both
+sides) the outline may be a seam the candidates never hold: a mirror ring's floor meets
+its wall along a 1-2 px dark line, lost in the reduced copy. ``seam_below_rim`` then
+searches the rim's shape scaled and moved along its minor axis on the full image, and
+``refine(..., seam=True)`` follows the line's darkest point instead of a gradient.
+
 ``plane_map`` turns the outline and the cavity spec into ``PlaneMap``: an affine map (a
 top-down or distant view). With a calibrated camera, ``plane_homography`` gives the
 plane's homography from the outline of a circular cavity (``circle_poses``: the closed-form
@@ -475,12 +481,86 @@ def inner_band_edge(lum, rim, smallest=0.85, largest=0.985, n=360):
     return ImageEllipse.make(rim.center, (rim.axes[0] * k, rim.axes[1] * k), rim.angle_deg)
 
 
-def refine(lum, ell, half_px=None, n=720):
+def bright_arc(lum, ell, n=360, ratio=1.2):
+    """Whether an ellipse runs along a bright curve (a caustic's arc) rather than an edge.
+
+    An outline is a step (floor and wall differ in brightness) or a thin dark seam; a
+    caustic is a bright ridge, darker on both sides. The median over ``n`` normals of the
+    profile (blurred 1 px) is taken at the ellipse (its largest value within 1.5 px) and
+    4% of the major axis either side (a caustic is no ellipse: its arc wanders from the
+    candidate by several px); it is a bright arc when the middle exceeds ``ratio`` times
+    both sides.
+
+    Arguments:
+        lum: (H, W) float32 luminance. ell: ``ImageEllipse`` in its pixels.
+
+    Returns:
+        bool.
+    """
+    h = max(4.0, 0.04 * ell.axes[0])
+    p, nrm = ell.points(n)
+    t = np.concatenate([[-h], np.arange(-1.5, 1.51, 0.25), [h]])
+    prof = np.median(_blurred_profiles(np.asarray(lum, np.float32),
+                                       p[:, None, :] + t[None, :, None] * nrm[:, None, :], 1.0), 0)
+    return bool(prof[1:-1].max() > ratio * max(prof[0], prof[-1]))
+
+
+def seam_below_rim(lum, rim, smallest=0.5, largest=0.99, max_shift=0.3, n=180):
+    """The plane's outline as a thin dark seam: the rim's shape scaled and moved along its
+    minor axis, or None where no seam shows.
+
+    In a render of a mirror ring the floor meets the wall along a dark line 1-2 px wide
+    rather than a step (the multi-bounce photon-map render); its image is the rim's shape
+    lower down: scaled (farther) and displaced along the rim's minor axis (the tilt).
+    The dark-line response is the black top-hat of the luminance (a 7 px closing minus the
+    image, over the closing), sampled at ``n`` points of every ellipse of scale
+    ``smallest`` .. ``largest`` and shift up to ``max_shift`` a along the minor axis, both in
+    1 px steps; the score is the median over the points (a seam round most of the wall
+    raises it, a caustic crossing in a few places does not). A seam counts where the best
+    score is at least 0.01 and 4 times the median score over the scan (in a noisy image
+    the top-hat of the noise alone is larger).
+
+    Arguments:
+        lum: (H, W) float32 luminance. rim: the rim's ``ImageEllipse`` in its pixels.
+
+    Returns:
+        ``ImageEllipse`` to a pixel or two (``refine(..., seam=True)`` it) or None.
+    """
+    g = cv2.GaussianBlur(np.asarray(lum, np.float32), (0, 0), 0.7)
+    close = cv2.morphologyEx(g, cv2.MORPH_CLOSE,
+                             cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)))
+    hat = (close - g) / np.maximum(close, 1e-3 * float(close.max()))
+    H, W = hat.shape
+    a, b = rim.axes
+    t = math.radians(rim.angle_deg)
+    c, s = math.cos(t), math.sin(t)
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ex, ey = a * np.cos(phi), b * np.sin(phi)
+    scales = np.arange(smallest, largest, 1.0 / a)
+    shifts = np.arange(-max_shift * a, max_shift * a, 1.0)
+    score = np.empty((len(scales), len(shifts)), np.float32)
+    for i, k in enumerate(scales):
+        u = rim.center[0] + k * (ex * c - ey * s) - shifts[:, None] * s
+        v = rim.center[1] + k * (ex * s + ey * c) + shifts[:, None] * c
+        inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        vals = hat[np.clip(np.rint(v), 0, H - 1).astype(int), np.clip(np.rint(u), 0, W - 1).astype(int)]
+        score[i] = np.median(np.where(inside, vals, 0), axis=1)
+    i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+    if score[i, j] < max(0.01, 4 * float(np.median(score))):
+        return None
+    k, d = scales[i], shifts[j]
+    return ImageEllipse.make((rim.center[0] - d * s, rim.center[1] + d * c), (k * a, k * b),
+                             rim.angle_deg)
+
+
+def refine(lum, ell, half_px=None, n=720, seam=False):
     """Subpixel outline: strongest gradient along ``n`` normals, then a robust ellipse fit.
 
     Arguments:
         lum: (H, W) float32 luminance. ell: the starting ``ImageEllipse``.
         half_px: half-length of the search along each normal (px).
+        seam: the outline is a thin dark line, not a step: the deepest relative dip below
+            both sides of the profile 2 px away, instead of the strongest gradient.
 
     Returns:
         The refined ``ImageEllipse`` (``ell`` itself when too few normals give an edge).
@@ -496,14 +576,27 @@ def refine(lum, ell, half_px=None, n=720):
     # steepest point of a 0.7 px blur wandered with the noise (centre 0.30 px off against
     # 0.09 px; bench_outline); a blurred step's steepest point stays where it was.
     prof = _blurred_profiles(np.asarray(lum, np.float32), q, 1.0)
-    d = np.abs(np.gradient(prof, step, axis=1))
+    if seam:
+        w = int(round(2.0 / step))
+        pad = np.pad(prof, ((0, 0), (w, w)), mode="edge")
+        # below both sides (beside a step the mean of the two would make a dip), relative
+        # to them: a seam is as deep on the dim side of the floor as on the bright one
+        side = np.minimum(pad[:, :-2 * w], pad[:, 2 * w:])
+        d = np.where(side > 0, (side - prof) / np.where(side > 0, side, 1), 0.0)
+    else:
+        d = np.abs(np.gradient(prof, step, axis=1))
     k = np.clip(np.argmax(d, axis=1), 1, len(t) - 2)
     rows = np.arange(n)
     a_, b_, c_ = d[rows, k - 1], d[rows, k], d[rows, k + 1]
     den = a_ - 2 * b_ + c_
     frac = np.where(den < 0, 0.5 * (a_ - c_) / np.where(den < 0, den, -1), 0.0)
     off = t[k] + np.clip(frac, -1, 1) * step
-    strong = b_ > 0.25 * np.median(b_[b_ > 0]) if np.any(b_ > 0) else np.zeros(n, bool)
+    if seam:
+        # where the seam is hidden (behind the near wall) the deepest dip is noise, a few
+        # percent against 10-40% on the seam: keep the dips of the deepest quarter's scale
+        strong = b_ > 0.5 * np.percentile(b_, 75)
+    else:
+        strong = b_ > 0.25 * np.median(b_[b_ > 0]) if np.any(b_ > 0) else np.zeros(n, bool)
     pts = p + off[:, None] * nrm
     keep = strong & (k > 1) & (k < len(t) - 2)
     cur = ell
@@ -557,7 +650,16 @@ def find_outlines(lum, cavity_aspect=1.0, rng=None, rounds=8):
             ((e.center[0] + 0.5) / f - 0.5, (e.center[1] + 0.5) / f - 0.5),
             (e.axes[0] / f, e.axes[1] / f), e.angle_deg)
         pick, rim = full(pick), full(rim)
-    plane = refine(lum, refine(lum, pick, half_px=max(3.0, 2.5 / f)))
+    seam = False
+    if pick is not rim and bright_arc(lum, pick):
+        # A caustic's bright arc passed for the plane's outline; the outline may be a
+        # seam the edge candidates never hold (a 1-2 px dark line vanishes in the copy).
+        pick, seam = seam_below_rim(lum, rim), True
+        if pick is None:
+            raise RunError("no outline of a cup floor or liquid surface found (the only "
+                           "candidate inside the rim is a caustic's bright arc); give it "
+                           "with --outline cx,cy,a,b,angle")
+    plane = refine(lum, refine(lum, pick, half_px=max(3.0, 2.5 / f), seam=seam), seam=seam)
     return plane, (None if rim == pick else rim)
 
 

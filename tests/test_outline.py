@@ -128,3 +128,86 @@ def test_inner_band_edge_finds_a_weak_floor_edge(step):
     assert inner is not None and abs(inner.axes[0] - 150.0) <= 0.5
     flat = np.where(r < 160, 1.0, 0.1).astype(np.float32) + rng.normal(0, 0.02, img.shape).astype(np.float32)
     assert outline.inner_band_edge(flat, rim) is None
+
+
+def _ellipse_distance(u, v, center, axes, angle_deg, n=4096):
+    """Distance (px) from pixel centres to an ellipse, by brute force over n of its points
+    (spacing about 2 pi a / n, well under a pixel for the sizes here; the error of the
+    nearest sample is below spacing^2 / 8 a)."""
+    t = np.radians(angle_deg)
+    s = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    x, y = axes[0] * np.cos(s), axes[1] * np.sin(s)
+    pu = center[0] + x * np.cos(t) - y * np.sin(t)
+    pv = center[1] + x * np.sin(t) + y * np.cos(t)
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(np.stack([pu, pv], 1)).query(np.stack([u.ravel(), v.ravel()], 1))
+    return d.reshape(u.shape)
+
+
+SEAM = dict(center=(250.4, 286.3), axes=(176.0, 158.4), angle_deg=0.0)  # floor: rim x 0.88
+
+
+@pytest.fixture(scope="module")
+def seam_image():
+    """A mirror ring's image: a rim (radius 200 x 180 px about (250, 260)) around a floor
+    whose outline is only a 1.2 px dark line (depth 40%), the floor's image 0.88 of the
+    rim's and 26 px lower, its lowest quarter hidden behind the rim's near side; a bright
+    Gaussian arc (a caustic) of another ellipse and 1% noise."""
+    rng = np.random.default_rng(7)
+    v, u = np.mgrid[0:560, 0:500].astype(np.float64)
+    rim = outline.ImageEllipse.make((250.0, 260.0), (200.0, 180.0), 0.0)
+    img = np.where(rim.gauge(np.stack([u, v], -1)) < 1, 0.5, 0.02)
+    d = _ellipse_distance(u, v, **SEAM)
+    hidden = v > 286.3 + 0.7 * 158.4
+    img = img * np.where(hidden, 1.0, 1 - 0.4 * np.exp(-0.5 * (d / 0.6) ** 2))
+    arc = _ellipse_distance(u, v, (262.0, 270.0), (120.0, 95.0), -30.0)
+    img = img + np.where(rim.gauge(np.stack([u, v], -1)) < 1, 0.6 * np.exp(-0.5 * (arc / 1.5) ** 2), 0)
+    img = img + rng.normal(0, 0.01, img.shape)
+    return img.astype(np.float32), rim
+
+
+def test_bright_arc_tells_a_caustic_from_an_outline(seam_image):
+    """The caustic-like arc counts as a bright arc; the seam, the rim's step and a flat
+    image do not."""
+    img, rim = seam_image
+    assert outline.bright_arc(img, outline.ImageEllipse.make((262.0, 270.0), (120.0, 95.0), -30.0))
+    assert not outline.bright_arc(img, outline.ImageEllipse.make(**SEAM))
+    assert not outline.bright_arc(img, rim)
+
+
+def test_seam_below_rim_finds_a_dark_seam(seam_image):
+    """The seam is found from the rim alone and refined onto the drawn ellipse: centre
+    within 0.5 px and axes within 0.3% (the hidden quarter leaves the fit's lower side to
+    the ellipse's shape); an image without the seam gives None."""
+    img, rim = seam_image
+    start = outline.seam_below_rim(img, rim)
+    assert start is not None
+    e = outline.refine(img, outline.refine(img, start, half_px=4.0, seam=True), seam=True)
+    assert np.hypot(e.center[0] - SEAM["center"][0], e.center[1] - SEAM["center"][1]) < 0.5
+    assert np.all(np.abs(np.array(e.axes) / SEAM["axes"] - 1) < 0.003)
+    v, u = np.mgrid[0:560, 0:500]
+    plain = np.where(rim.gauge(np.stack([u, v], -1)) < 1, 0.5, 0.02).astype(np.float32)
+    plain += np.random.default_rng(8).normal(0, 0.01, plain.shape).astype(np.float32)
+    assert outline.seam_below_rim(plain, rim) is None
+
+
+def test_multibounce_render_outline_is_the_floor_seam(photos_dir):
+    """The photon-map ring render (../shared/photos): its floor meets the mirror wall along
+    a 1-2 px dark seam and the edge candidates' pick is the first-bounce caustic's bright
+    arc. The outline found is the seam: within 3 px of the seam's darkest pixels read by
+    hand from 1 px-blurred profiles (left u = 154.5 and right u = 1893 on row 1097, top
+    v = 314 on column 1023). 3 px: the seam itself departs from any one ellipse by about
+    that much (the best ellipse through its top is 3 px inside its sides)."""
+    from caustic_fit.imageio import read_photo
+
+    lum = read_photo(photos_dir / "render-photonmap-ring-multibounce.png")
+    plane, rim = outline.find_outlines(lum)
+    assert rim is not None and rim.axes[0] > 950  # the disc's edge, the rim
+    cu, cv = plane.center
+    a, b = plane.axes
+    t = np.radians(plane.angle_deg)
+    assert abs(t) < np.radians(2)  # the rim's axes are the image's
+    half = a * np.sqrt(1 - ((1097.0 - cv) / b) ** 2)
+    assert abs(cu - half - 154.5) < 3 and abs(cu + half - 1893.0) < 3
+    assert abs(cv - b - 314.0) < 3

@@ -1,0 +1,73 @@
+"""Benchmark: the third-party photos and renders in ../shared/photos (no ground truth).
+
+For each picture prints the outline found, the number of ridge points, and what
+``caustic-fit estimate-source`` makes of it (the light's azimuth and inverse_distance, or
+the reason it refuses), with the bounces the picture shows. For the empty mug it also
+prints how much of the floor's outline, placed by hand, carries Canny edges (the angular
+coverage the RANSAC search scores) against the candidates the search returns. Compare
+with the cross-checks in ../shared/photos/README.md; overlays go to --out (never into the
+repository: the photos carry no licence).
+
+Usage: python benchmarks/bench_photos.py [--out DIR]
+"""
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from caustic_fit import outline
+from caustic_fit.imageio import read_photo
+
+PHOTOS = Path(__file__).resolve().parents[2] / "shared" / "photos"
+CASES = [("real-coffee-surface.webp", 1), ("real-empty-mug-floor.jpg", 1),
+         ("render-povray-ring.png", 1), ("render-povray-cardioid-wall.png", 1),
+         ("render-photonmap-ring-multibounce.png", 2),
+         ("render-photonmap-ring-multibounce.png", 3)]
+MUG_FLOOR_BY_HAND = "537.4,347.6,159.4,146.7,28.2"
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "caustic_fit.cli", *args],
+                          capture_output=True, text=True)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "bench_photos")
+    args = ap.parse_args()
+    if not PHOTOS.is_dir():
+        sys.exit(f"bench_photos: {PHOTOS} is not here")
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name, bounces in CASES:
+        photo, js = PHOTOS / name, args.out / f"{name}-{bounces}.json"
+        r = _cli("ridges", str(photo), "--cavity", "circle:radius=40", "--json", "-")
+        doc = json.loads(r.stdout) if r.returncode == 0 else None
+        o = doc["outline"] if doc else None
+        print(f"{name} (bounces {bounces})")
+        if o:
+            print(f"  outline centre ({o['center_px'][0]:.1f}, {o['center_px'][1]:.1f}) px, "
+                  f"axes ({o['axes_px'][0]:.1f}, {o['axes_px'][1]:.1f}) px, "
+                  f"angle {o['angle_deg']:.1f} deg; {len(doc['points_px'])} ridge points")
+        else:
+            print(f"  ridges: {r.stderr.strip()}")
+        r = _cli("estimate-source", str(photo), "--cavity", "circle:radius=40",
+                 "--bounces", str(bounces), "--json", str(js),
+                 "--overlay", str(args.out / f"{name}-{bounces}.png"))
+        print("  " + (r.stdout.strip().split(": ", 1)[-1] if r.returncode == 0
+                      else r.stderr.strip().split(": ", 3)[-1]), flush=True)
+    lum = read_photo(PHOTOS / "real-empty-mug-floor.jpg")
+    pts, grad, _ = outline._edges(lum)
+    hand = outline.parse_outline(MUG_FLOOR_BY_HAND)
+    _, cov = outline._support(hand, pts, grad, 1.0)
+    cands = outline.ransac_candidates(lum, rounds=30, min_coverage=0.0)
+    better = sum(c > cov for _, c in cands)
+    print(f"empty mug: the floor by hand ({MUG_FLOOR_BY_HAND}) has edges along "
+          f"{100 * cov:.0f}% of its angle; {better} of the {len(cands)} RANSAC candidates "
+          f"cover more")
+
+
+if __name__ == "__main__":
+    main()
