@@ -34,6 +34,15 @@ def _cli(*args):
                           capture_output=True, text=True)
 
 
+def _strip(text, prefixes):
+    """The message without the command's and the photo's names."""
+    text = text.strip()
+    for p in sorted(prefixes, key=len, reverse=True):
+        if text.startswith(p):
+            return text[len(p):]
+    return text
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "bench_photos")
@@ -41,23 +50,26 @@ def main():
     if not PHOTOS.is_dir():
         sys.exit(f"bench_photos: {PHOTOS} is not here")
     args.out.mkdir(parents=True, exist_ok=True)
+    ridges = {}
     for name, bounces in CASES:
         photo, js = PHOTOS / name, args.out / f"{name}-{bounces}.json"
-        r = _cli("ridges", str(photo), "--cavity", "circle:radius=40", "--json", "-")
-        doc = json.loads(r.stdout) if r.returncode == 0 else None
-        o = doc["outline"] if doc else None
+        prefixes = (f"{photo}: ", f"caustic-fit: failed: {photo}: ", "caustic-fit: ")
+        if name not in ridges:
+            r = _cli("ridges", str(photo), "--cavity", "circle:radius=40", "--json", "-")
+            ridges[name] = (json.loads(r.stdout) if r.returncode == 0 else None, r.stderr)
+        doc, err = ridges[name]
         print(f"{name} (bounces {bounces})")
-        if o:
+        if doc:
+            o = doc["outline"]
             print(f"  outline centre ({o['center_px'][0]:.1f}, {o['center_px'][1]:.1f}) px, "
                   f"axes ({o['axes_px'][0]:.1f}, {o['axes_px'][1]:.1f}) px, "
                   f"angle {o['angle_deg']:.1f} deg; {len(doc['points_px'])} ridge points")
         else:
-            print(f"  ridges: {r.stderr.strip()}")
+            print(f"  ridges: {_strip(err, prefixes)}")
         r = _cli("estimate-source", str(photo), "--cavity", "circle:radius=40",
                  "--bounces", str(bounces), "--json", str(js),
                  "--overlay", str(args.out / f"{name}-{bounces}.png"))
-        print("  " + (r.stdout.strip().split(": ", 1)[-1] if r.returncode == 0
-                      else r.stderr.strip().split(": ", 3)[-1]), flush=True)
+        print("  " + _strip(r.stdout if r.returncode == 0 else r.stderr, prefixes), flush=True)
     lum = read_photo(PHOTOS / "real-empty-mug-floor.jpg")
     pts, grad, _ = outline._edges(lum)
     hand = outline.parse_outline(MUG_FLOOR_BY_HAND)

@@ -65,6 +65,8 @@ from caustic_fit.io import InputError, RunError
 
 WORK_PX = 800  # the longest side of the copy the RANSAC search runs on
 SECTORS = 72
+NO_OUTLINE = ("no outline of a cup floor or liquid surface found ({}); give it with "
+              "--outline cx,cy,a,b,angle")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -487,9 +489,10 @@ def bright_arc(lum, ell, n=360, ratio=1.2):
     An outline is a step (floor and wall differ in brightness) or a thin dark seam; a
     caustic is a bright ridge, darker on both sides. The median over ``n`` normals of the
     profile (blurred 1 px) is taken at the ellipse (its largest value within 1.5 px) and
-    4% of the major axis either side (a caustic is no ellipse: its arc wanders from the
-    candidate by several px); it is a bright arc when the middle exceeds ``ratio`` times
-    both sides.
+    4% of the major axis (at least 4 px) either side (a caustic is no ellipse: its arc
+    wanders from the candidate by several px); it is a bright arc when the middle exceeds
+    ``ratio`` times both sides. A rim band narrower than that is one too: callers leave
+    out the band's inner edge (``_band_edges``).
 
     Arguments:
         lum: (H, W) float32 luminance. ell: ``ImageEllipse`` in its pixels.
@@ -517,8 +520,11 @@ def seam_below_rim(lum, rim, smallest=0.5, largest=0.99, max_shift=0.3, n=180):
     ``smallest`` .. ``largest`` and shift up to ``max_shift`` a along the minor axis, both in
     1 px steps; the score is the median over the points (a seam round most of the wall
     raises it, a caustic crossing in a few places does not). A seam counts where the best
-    score is at least 0.01 and 4 times the median score over the scan (in a noisy image
-    the top-hat of the noise alone is larger).
+    score is at least 0.01 and twice the top-hat's 75th percentile inside the rim (its
+    level from noise and texture), and lies inside the scan, not on its border. Measured
+    (``seam_below_rim`` on each photo's rim): the multi-bounce render's seam 0.0198
+    against 0.0087 (2.3 times); the coffee photo's best 1.2 times, on the scan's border;
+    the empty mug's 1.5 times.
 
     Arguments:
         lum: (H, W) float32 luminance. rim: the rim's ``ImageEllipse`` in its pixels.
@@ -529,7 +535,7 @@ def seam_below_rim(lum, rim, smallest=0.5, largest=0.99, max_shift=0.3, n=180):
     g = cv2.GaussianBlur(np.asarray(lum, np.float32), (0, 0), 0.7)
     close = cv2.morphologyEx(g, cv2.MORPH_CLOSE,
                              cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)))
-    hat = (close - g) / np.maximum(close, 1e-3 * float(close.max()))
+    hat = (close - g) / np.maximum(close, max(1e-3 * float(close.max()), 1e-12))
     H, W = hat.shape
     a, b = rim.axes
     t = math.radians(rim.angle_deg)
@@ -537,7 +543,7 @@ def seam_below_rim(lum, rim, smallest=0.5, largest=0.99, max_shift=0.3, n=180):
     phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
     ex, ey = a * np.cos(phi), b * np.sin(phi)
     scales = np.arange(smallest, largest, 1.0 / a)
-    shifts = np.arange(-max_shift * a, max_shift * a, 1.0)
+    shifts = np.arange(-max_shift * a, max_shift * a + 0.5, 1.0)
     score = np.empty((len(scales), len(shifts)), np.float32)
     for i, k in enumerate(scales):
         u = rim.center[0] + k * (ex * c - ey * s) - shifts[:, None] * s
@@ -546,7 +552,9 @@ def seam_below_rim(lum, rim, smallest=0.5, largest=0.99, max_shift=0.3, n=180):
         vals = hat[np.clip(np.rint(v), 0, H - 1).astype(int), np.clip(np.rint(u), 0, W - 1).astype(int)]
         score[i] = np.median(np.where(inside, vals, 0), axis=1)
     i, j = np.unravel_index(int(np.argmax(score)), score.shape)
-    if score[i, j] < max(0.01, 4 * float(np.median(score))):
+    level = float(np.percentile(hat[rim.mask(hat.shape)], 75))
+    border = i in (0, len(scales) - 1) or j in (0, len(shifts) - 1)
+    if border or not score[i, j] >= max(0.01, 2 * level):
         return None
     k, d = scales[i], shifts[j]
     return ImageEllipse.make((rim.center[0] - d * s, rim.center[1] + d * c), (k * a, k * b),
@@ -554,7 +562,8 @@ def seam_below_rim(lum, rim, smallest=0.5, largest=0.99, max_shift=0.3, n=180):
 
 
 def refine(lum, ell, half_px=None, n=720, seam=False):
-    """Subpixel outline: strongest gradient along ``n`` normals, then a robust ellipse fit.
+    """Subpixel outline: strongest gradient (or darkest seam) along ``n`` normals, then a
+    robust ellipse fit.
 
     Arguments:
         lum: (H, W) float32 luminance. ell: the starting ``ImageEllipse``.
@@ -581,8 +590,9 @@ def refine(lum, ell, half_px=None, n=720, seam=False):
         pad = np.pad(prof, ((0, 0), (w, w)), mode="edge")
         # below both sides (beside a step the mean of the two would make a dip), relative
         # to them: a seam is as deep on the dim side of the floor as on the bright one
-        side = np.minimum(pad[:, :-2 * w], pad[:, 2 * w:])
-        d = np.where(side > 0, (side - prof) / np.where(side > 0, side, 1), 0.0)
+        side = np.maximum(np.minimum(pad[:, :-2 * w], pad[:, 2 * w:]),
+                          max(1e-3 * float(np.abs(prof).max()), 1e-12))
+        d = (side - prof) / side
     else:
         d = np.abs(np.gradient(prof, step, axis=1))
     k = np.clip(np.argmax(d, axis=1), 1, len(t) - 2)
@@ -594,7 +604,7 @@ def refine(lum, ell, half_px=None, n=720, seam=False):
     if seam:
         # where the seam is hidden (behind the near wall) the deepest dip is noise, a few
         # percent against 10-40% on the seam: keep the dips of the deepest quarter's scale
-        strong = b_ > 0.5 * np.percentile(b_, 75)
+        strong = (b_ > 0) & (b_ > 0.5 * np.percentile(b_, 75))
     else:
         strong = b_ > 0.25 * np.median(b_[b_ > 0]) if np.any(b_ > 0) else np.zeros(n, bool)
     pts = p + off[:, None] * nrm
@@ -640,25 +650,26 @@ def find_outlines(lum, cavity_aspect=1.0, rng=None, rounds=8):
     small = cv2.resize(lum, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1 else lum
     cands = ransac_candidates(small, rng=rng, rounds=rounds)
     pick, rim = choose_plane(cands, cavity_aspect)
+    # a caustic's bright arc may pass for the plane's outline in an oblique view; the
+    # inner edge of a narrow bright rim band looks the same to ``bright_arc``
+    suspect = pick is not None and pick is not rim and not _band_edges(rim, pick)
     if pick is not None and pick is rim:
         pick = inner_band_edge(small, rim) or rim
     if pick is None:
-        raise RunError("no outline of a cup floor or liquid surface found (no ellipse has "
-                       "edges along 30% of its length); give it with --outline cx,cy,a,b,angle")
+        raise RunError(NO_OUTLINE.format("no ellipse has edges along 30% of its length"))
     if f < 1:
         full = lambda e: ImageEllipse.make(  # noqa: E731
             ((e.center[0] + 0.5) / f - 0.5, (e.center[1] + 0.5) / f - 0.5),
             (e.axes[0] / f, e.axes[1] / f), e.angle_deg)
         pick, rim = full(pick), full(rim)
-    seam = False
-    if pick is not rim and bright_arc(lum, pick):
-        # A caustic's bright arc passed for the plane's outline; the outline may be a
-        # seam the edge candidates never hold (a 1-2 px dark line vanishes in the copy).
-        pick, seam = seam_below_rim(lum, rim), True
+    seam = suspect and bright_arc(lum, pick)
+    if seam:
+        # the outline may be a seam the edge candidates never hold (a 1-2 px dark line
+        # vanishes in the reduced copy)
+        pick = seam_below_rim(lum, rim)
         if pick is None:
-            raise RunError("no outline of a cup floor or liquid surface found (the only "
-                           "candidate inside the rim is a caustic's bright arc); give it "
-                           "with --outline cx,cy,a,b,angle")
+            raise RunError(NO_OUTLINE.format("the candidate inside the rim is a "
+                                             "caustic's bright arc"))
     plane = refine(lum, refine(lum, pick, half_px=max(3.0, 2.5 / f), seam=seam), seam=seam)
     return plane, (None if rim == pick else rim)
 

@@ -145,51 +145,85 @@ def _ellipse_distance(u, v, center, axes, angle_deg, n=4096):
     return d.reshape(u.shape)
 
 
-SEAM = dict(center=(250.4, 286.3), axes=(176.0, 158.4), angle_deg=0.0)  # floor: rim x 0.88
+RIM = dict(center=(250.0, 260.0), axes=(200.0, 180.0))
 
 
-@pytest.fixture(scope="module")
-def seam_image():
-    """A mirror ring's image: a rim (radius 200 x 180 px about (250, 260)) around a floor
-    whose outline is only a 1.2 px dark line (depth 40%), the floor's image 0.88 of the
-    rim's and 26 px lower, its lowest quarter hidden behind the rim's near side; a bright
-    Gaussian arc (a caustic) of another ellipse and 1% noise."""
+def _seam(angle_deg):
+    """The floor's seam of ``_seam_image``: 0.8813 of the rim's size (between the search's
+    1 px steps) and 26.3 px lower along the rim's minor axis."""
+    t = np.radians(angle_deg)
+    return dict(center=(250.0 - 26.3 * np.sin(t), 260.0 + 26.3 * np.cos(t)),
+                axes=(0.8813 * 200.0, 0.8813 * 180.0), angle_deg=angle_deg)
+
+
+def _seam_image(angle_deg, seam=True):
+    """A mirror ring's image: a rim (200 x 180 px about (250, 260), rotated by
+    ``angle_deg``) around a floor whose outline is only a 1.2 px dark line (depth 40%),
+    its nearest quarter hidden behind the rim's near side; a bright Gaussian arc (a
+    caustic) of another ellipse and 1% noise."""
     rng = np.random.default_rng(7)
-    v, u = np.mgrid[0:560, 0:500].astype(np.float64)
-    rim = outline.ImageEllipse.make((250.0, 260.0), (200.0, 180.0), 0.0)
-    img = np.where(rim.gauge(np.stack([u, v], -1)) < 1, 0.5, 0.02)
-    d = _ellipse_distance(u, v, **SEAM)
-    hidden = v > 286.3 + 0.7 * 158.4
-    img = img * np.where(hidden, 1.0, 1 - 0.4 * np.exp(-0.5 * (d / 0.6) ** 2))
-    arc = _ellipse_distance(u, v, (262.0, 270.0), (120.0, 95.0), -30.0)
-    img = img + np.where(rim.gauge(np.stack([u, v], -1)) < 1, 0.6 * np.exp(-0.5 * (arc / 1.5) ** 2), 0)
+    v, u = np.mgrid[0:560, 0:520].astype(np.float64)
+    uv = np.stack([u, v], -1)
+    rim = outline.ImageEllipse.make(RIM["center"], RIM["axes"], angle_deg)
+    inside = rim.gauge(uv) < 1
+    img = np.where(inside, 0.5, 0.02)
+    if seam:
+        S = _seam(angle_deg)
+        floor = outline.ImageEllipse.make(**S)
+        _, y = floor.local(uv)
+        dark = 0.4 * np.exp(-0.5 * (_ellipse_distance(u, v, **S) / 0.6) ** 2)
+        img = img * np.where(y > 0.7 * S["axes"][1], 1.0, 1 - dark)
+    arc = _ellipse_distance(u, v, (262.0, 270.0), (120.0, 95.0), angle_deg - 30.0)
+    img = img + np.where(inside, 0.6 * np.exp(-0.5 * (arc / 1.5) ** 2), 0)
     img = img + rng.normal(0, 0.01, img.shape)
     return img.astype(np.float32), rim
 
 
-def test_bright_arc_tells_a_caustic_from_an_outline(seam_image):
+def test_bright_arc_tells_a_caustic_from_an_outline():
     """The caustic-like arc counts as a bright arc; the seam, the rim's step and a flat
-    image do not."""
-    img, rim = seam_image
+    noisy image do not."""
+    img, rim = _seam_image(0.0)
     assert outline.bright_arc(img, outline.ImageEllipse.make((262.0, 270.0), (120.0, 95.0), -30.0))
-    assert not outline.bright_arc(img, outline.ImageEllipse.make(**SEAM))
+    assert not outline.bright_arc(img, outline.ImageEllipse.make(**_seam(0.0)))
     assert not outline.bright_arc(img, rim)
+    flat = 0.5 + np.random.default_rng(3).normal(0, 0.01, img.shape).astype(np.float32)
+    assert not outline.bright_arc(flat, rim)
 
 
-def test_seam_below_rim_finds_a_dark_seam(seam_image):
+@pytest.mark.parametrize("angle_deg", [0.0, 30.0, -60.0])
+def test_seam_below_rim_finds_a_dark_seam(angle_deg):
     """The seam is found from the rim alone and refined onto the drawn ellipse: centre
-    within 0.5 px and axes within 0.3% (the hidden quarter leaves the fit's lower side to
-    the ellipse's shape); an image without the seam gives None."""
-    img, rim = seam_image
+    within 0.1 px and axes within 0.05% (measured 0.02 px and 0.014% unrotated; the
+    search's start is up to 0.5 px and 0.3 px off, its 1 px steps); without the seam,
+    None."""
+    img, rim = _seam_image(angle_deg)
+    S = _seam(angle_deg)
     start = outline.seam_below_rim(img, rim)
     assert start is not None
     e = outline.refine(img, outline.refine(img, start, half_px=4.0, seam=True), seam=True)
-    assert np.hypot(e.center[0] - SEAM["center"][0], e.center[1] - SEAM["center"][1]) < 0.5
-    assert np.all(np.abs(np.array(e.axes) / SEAM["axes"] - 1) < 0.003)
-    v, u = np.mgrid[0:560, 0:500]
-    plain = np.where(rim.gauge(np.stack([u, v], -1)) < 1, 0.5, 0.02).astype(np.float32)
-    plain += np.random.default_rng(8).normal(0, 0.01, plain.shape).astype(np.float32)
+    assert np.hypot(e.center[0] - S["center"][0], e.center[1] - S["center"][1]) < 0.1
+    assert np.all(np.abs(np.array(e.axes) / S["axes"] - 1) < 5e-4)
+    plain, rim = _seam_image(angle_deg, seam=False)
     assert outline.seam_below_rim(plain, rim) is None
+
+
+@pytest.mark.parametrize("size, radius, band", [(800, 300.0, 6.0), (1600, 600.0, 12.0)])
+def test_a_narrow_bright_rim_band_is_no_caustic(size, radius, band):
+    """Top-down: a floor (0.35) inside a bright rim band (0.9) 2% of the radius wide, on a
+    dark table. The band's inner edge is the outline (within 0.3 px), not a caustic's
+    bright arc (the band is narrower than ``bright_arc``'s reach), on an image the search
+    reduces (1600 px) and one it does not."""
+    import cv2
+
+    c = (size / 2 + 0.3, size / 2 - 0.4)
+    v, u = np.mgrid[0:size, 0:size].astype(np.float64)
+    r = np.hypot(u - c[0], v - c[1])
+    img = np.where(r < radius - band, 0.35, np.where(r < radius, 0.9, 0.05))
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 1.2)
+    img += np.random.default_rng(5).normal(0, 0.01, img.shape).astype(np.float32)
+    plane, _ = outline.find_outlines(img)
+    assert np.hypot(plane.center[0] - c[0], plane.center[1] - c[1]) < 0.3
+    assert np.all(np.abs(np.array(plane.axes) - (radius - band)) < 0.3)
 
 
 def test_multibounce_render_outline_is_the_floor_seam(photos_dir):
@@ -197,8 +231,9 @@ def test_multibounce_render_outline_is_the_floor_seam(photos_dir):
     a 1-2 px dark seam and the edge candidates' pick is the first-bounce caustic's bright
     arc. The outline found is the seam: within 3 px of the seam's darkest pixels read by
     hand from 1 px-blurred profiles (left u = 154.5 and right u = 1893 on row 1097, top
-    v = 314 on column 1023). 3 px: the seam itself departs from any one ellipse by about
-    that much (the best ellipse through its top is 3 px inside its sides)."""
+    v = 314 on column 1023). 3 px: the seam is no exact ellipse (an ellipse through its
+    top misses its sides by a few px), and its hidden near quarter leaves the fit free
+    there."""
     from caustic_fit.imageio import read_photo
 
     lum = read_photo(photos_dir / "render-photonmap-ring-multibounce.png")
