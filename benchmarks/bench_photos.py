@@ -2,9 +2,10 @@
 
 For each picture prints the outline found, the number of ridge points, and what
 ``caustic-fit estimate-source`` makes of it (the light's azimuth and inverse_distance, or
-the reason it refuses), with the bounces the picture shows. For the empty mug it also
-prints how much of the floor's outline, placed by hand, carries Canny edges (the angular
-coverage the RANSAC search scores) against the candidates the search returns. Compare
+the reason it refuses), with the bounces the picture shows. For the empty mug it also runs
+with the floor's outline placed by hand, and prints how much of that outline carries
+Canny edges (the angular coverage the RANSAC search scores) against the candidates the
+search returns. Compare
 with the cross-checks in ../shared/photos/README.md; overlays go to --out (never into the
 repository: the photos carry no licence).
 
@@ -22,11 +23,12 @@ from caustic_fit import outline
 from caustic_fit.imageio import read_photo
 
 PHOTOS = Path(__file__).resolve().parents[2] / "shared" / "photos"
-CASES = [("real-coffee-surface.webp", 1), ("real-empty-mug-floor.jpg", 1),
-         ("render-povray-ring.png", 1), ("render-povray-cardioid-wall.png", 1),
-         ("render-photonmap-ring-multibounce.png", 2),
-         ("render-photonmap-ring-multibounce.png", 3)]
 MUG_FLOOR_BY_HAND = "537.4,347.6,159.4,146.7,28.2"
+CASES = [("real-coffee-surface.webp", 1, None), ("real-empty-mug-floor.jpg", 1, None),
+         ("real-empty-mug-floor.jpg", 1, MUG_FLOOR_BY_HAND),
+         ("render-povray-ring.png", 1, None), ("render-povray-cardioid-wall.png", 1, None),
+         ("render-photonmap-ring-multibounce.png", 2, None),
+         ("render-photonmap-ring-multibounce.png", 3, None)]
 
 
 def _cli(*args):
@@ -51,14 +53,17 @@ def main():
         sys.exit(f"bench_photos: {PHOTOS} is not here")
     args.out.mkdir(parents=True, exist_ok=True)
     ridges = {}
-    for name, bounces in CASES:
-        photo, js = PHOTOS / name, args.out / f"{name}-{bounces}.json"
+    for name, bounces, by_hand in CASES:
+        tag = f"{name}-{bounces}" + ("-by-hand" if by_hand else "")
+        photo, js = PHOTOS / name, args.out / f"{tag}.json"
+        hand = ["--outline", by_hand] if by_hand else []
         prefixes = (f"{photo}: ", f"caustic-fit: failed: {photo}: ", "caustic-fit: ")
-        if name not in ridges:
-            r = _cli("ridges", str(photo), "--cavity", "circle:radius=40", "--json", "-")
-            ridges[name] = (json.loads(r.stdout) if r.returncode == 0 else None, r.stderr)
-        doc, err = ridges[name]
-        print(f"{name} (bounces {bounces})")
+        if (name, by_hand) not in ridges:
+            r = _cli("ridges", str(photo), "--cavity", "circle:radius=40", *hand, "--json", "-")
+            ridges[name, by_hand] = (json.loads(r.stdout) if r.returncode == 0 else None,
+                                     r.stderr)
+        doc, err = ridges[name, by_hand]
+        print(f"{name} (bounces {bounces}" + (f", --outline {by_hand})" if by_hand else ")"))
         if doc:
             o = doc["outline"]
             print(f"  outline centre ({o['center_px'][0]:.1f}, {o['center_px'][1]:.1f}) px, "
@@ -66,9 +71,9 @@ def main():
                   f"angle {o['angle_deg']:.1f} deg; {len(doc['points_px'])} ridge points")
         else:
             print(f"  ridges: {_strip(err, prefixes)}")
-        r = _cli("estimate-source", str(photo), "--cavity", "circle:radius=40",
+        r = _cli("estimate-source", str(photo), "--cavity", "circle:radius=40", *hand,
                  "--bounces", str(bounces), "--json", str(js),
-                 "--overlay", str(args.out / f"{name}-{bounces}.png"))
+                 "--overlay", str(args.out / f"{tag}.png"))
         print("  " + _strip(r.stdout if r.returncode == 0 else r.stderr, prefixes), flush=True)
     lum = read_photo(PHOTOS / "real-empty-mug-floor.jpg")
     pts, grad, _ = outline._edges(lum)
