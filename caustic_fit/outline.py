@@ -521,10 +521,10 @@ def seam_below_rim(lum, rim, smallest=0.5, largest=0.99, max_shift=0.3, n=180):
     1 px steps; the score is the median over the points (a seam round most of the wall
     raises it, a caustic crossing in a few places does not). A seam counts where the best
     score is at least 0.01 and twice the top-hat's 75th percentile inside the rim (its
-    level from noise and texture), and lies inside the scan, not on its border. Measured
-    (``seam_below_rim`` on each photo's rim): the multi-bounce render's seam 0.0198
-    against 0.0087 (2.3 times); the coffee photo's best 1.2 times, on the scan's border;
-    the empty mug's 1.5 times.
+    level from noise and texture), and lies inside the scan, not on its border: on the
+    coffee and empty-mug photos, which have no seam, the best fails one or the other.
+    The scan is hundreds of thousands of ellipses on a large image (it grows with the
+    rim's size squared), paid only where ``find_outlines`` calls it.
 
     Arguments:
         lum: (H, W) float32 luminance. rim: the rim's ``ImageEllipse`` in its pixels.
