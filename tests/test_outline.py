@@ -246,3 +246,15 @@ def test_multibounce_render_outline_is_the_floor_seam(photos_dir):
     half = a * np.sqrt(1 - ((1097.0 - cv) / b) ** 2)
     assert abs(cu - half - 154.5) < 3 and abs(cu + half - 1893.0) < 3
     assert abs(cv - b - 314.0) < 3
+
+
+@pytest.mark.parametrize("name", ["real-coffee-surface.webp", "real-empty-mug-floor.jpg"])
+def test_no_seam_in_photos_without_one(photos_dir, name):
+    """The two photographs (../shared/photos) have no floor seam: below their rims the seam
+    search finds nothing it accepts (rather than a wrong outline)."""
+    from caustic_fit.imageio import read_photo
+
+    lum = read_photo(photos_dir / name)
+    _, rim = outline.find_outlines(lum)
+    assert rim is not None
+    assert outline.seam_below_rim(lum, rim) is None
