@@ -90,6 +90,14 @@ class ImageEllipse:
         (cu, cv), (w, h), ang = box
         return cls.make((cu, cv), (w / 2, h / 2), ang)
 
+    def scaled(self, k, shift=0.0):
+        """This ellipse scaled by ``k`` about its centre and moved ``shift`` px along its
+        minor axis (toward +v at angle 0): the image of the same wall curve farther away."""
+        t = math.radians(self.angle_deg)
+        return ImageEllipse.make((self.center[0] - shift * math.sin(t),
+                                  self.center[1] + shift * math.cos(t)),
+                                 (self.axes[0] * k, self.axes[1] * k), self.angle_deg)
+
     def to_dict(self):
         return {"center_px": list(self.center), "axes_px": list(self.axes),
                 "angle_deg": self.angle_deg}
@@ -472,15 +480,14 @@ def inner_band_edge(lum, rim, smallest=0.85, largest=0.985, n=360):
     """
     a = rim.axes[0]
     scales = np.arange(smallest, largest, 0.5 / a)
-    ring = np.stack([ImageEllipse.make(rim.center, (rim.axes[0] * k, rim.axes[1] * k),
-                                       rim.angle_deg).points(n)[0] for k in scales], 1)
+    ring = np.stack([rim.scaled(k).points(n)[0] for k in scales], 1)
     change = np.abs(np.diff(_blurred_profiles(lum, ring, 1.0), axis=1))  # (n, T - 1)
     score = np.median(change, axis=0)
     best = int(np.argmax(score))
     if score[best] < 4 * np.median(score):
         return None
     k = (scales[best] + scales[best + 1]) / 2
-    return ImageEllipse.make(rim.center, (rim.axes[0] * k, rim.axes[1] * k), rim.angle_deg)
+    return rim.scaled(k)
 
 
 def bright_arc(lum, ell, n=360, ratio=1.2):
@@ -537,17 +544,15 @@ def seam_below_rim(lum, rim, smallest=0.5, largest=0.99, max_shift=0.3, n=180):
                              cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)))
     hat = (close - g) / np.maximum(close, max(1e-3 * float(close.max()), 1e-12))
     H, W = hat.shape
-    a, b = rim.axes
+    a = rim.axes[0]
     t = math.radians(rim.angle_deg)
-    c, s = math.cos(t), math.sin(t)
-    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    ex, ey = a * np.cos(phi), b * np.sin(phi)
+    minor = np.array([-math.sin(t), math.cos(t)])
     scales = np.arange(smallest, largest, 1.0 / a)
     shifts = np.arange(-max_shift * a, max_shift * a + 0.5, 1.0)
     score = np.empty((len(scales), len(shifts)), np.float32)
     for i, k in enumerate(scales):
-        u = rim.center[0] + k * (ex * c - ey * s) - shifts[:, None] * s
-        v = rim.center[1] + k * (ex * s + ey * c) + shifts[:, None] * c
+        q = rim.scaled(k).points(n)[0][None] + shifts[:, None, None] * minor
+        u, v = q[..., 0], q[..., 1]
         inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
         vals = hat[np.clip(np.rint(v), 0, H - 1).astype(int), np.clip(np.rint(u), 0, W - 1).astype(int)]
         score[i] = np.median(np.where(inside, vals, 0), axis=1)
@@ -556,9 +561,7 @@ def seam_below_rim(lum, rim, smallest=0.5, largest=0.99, max_shift=0.3, n=180):
     border = i in (0, len(scales) - 1) or j in (0, len(shifts) - 1)
     if border or not score[i, j] >= max(0.01, 2 * level):
         return None
-    k, d = scales[i], shifts[j]
-    return ImageEllipse.make((rim.center[0] - d * s, rim.center[1] + d * c), (k * a, k * b),
-                             rim.angle_deg)
+    return rim.scaled(scales[i], shifts[j])
 
 
 def refine(lum, ell, half_px=None, n=720, seam=False):

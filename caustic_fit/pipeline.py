@@ -574,10 +574,11 @@ def support_px(wall, pmap, samples=360):
 def run_fit_cavity(args):
     """``caustic-fit fit-cavity``; returns the exit code."""
     settings = load_settings("fit-cavity", args.pipeline)
+    from caustic_fit import cavity_fit
+
     wall, outline, camera = _common(args)
     family, order = parse_family(args.family)
     fits = {}
-    from caustic_fit import cavity_fit
 
     def work(photo):
         pf = cavity_fit.estimate_photo(_read(photo, args, camera), wall, settings, family,

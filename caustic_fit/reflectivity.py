@@ -175,7 +175,7 @@ def _wall_facts(wall, source, wall_theta):
     return R, inside, wall.point(wall_theta)
 
 
-def focusing(g, source, wall, inside=None):
+def focusing(g, source, wall, inside):
     """The 2D part of the fold amplitude and the path lengths, per bounce and ray.
 
     Returns dict of numpy arrays: ``f2d`` (N, M) sqrt(2) |dphi/dtheta| / sqrt(|beta'| |s'|)
@@ -185,7 +185,7 @@ def focusing(g, source, wall, inside=None):
     where its ray crosses the footprint inwards (0 inside, the entry for the sun);
     ``lit_normal`` (N, M, 2) the unit normal toward the lit side (mm frame); ``rho``
     (N, M) the caustic's radius of curvature (mm). ``inside``: whether the lamp lies
-    inside the wall (None: computed here).
+    inside the wall.
     """
     dC, r, dr = g["dpoints"], g["directions"], g["ddirections"]
     beta1 = r[..., 0] * dr[..., 1] - r[..., 1] * dr[..., 0]  # d(ray angle)/d theta1
@@ -199,8 +199,6 @@ def focusing(g, source, wall, inside=None):
         S = xyw[:2] / xyw[2]
         ell1 = np.hypot(*(g["x1"] - S).T)
         dphi = across / np.maximum(ell1, 1e-300)
-        if inside is None:
-            inside = bool(_wall_facts(wall, source, jnp.zeros(1))[1])
         ell_in = np.zeros_like(ell1) if inside else ell1 - g["back"]
     before = np.concatenate([np.zeros((1,) + ell1.shape), np.cumsum(g["chord"], 0)[:-1]])
     ell = ell1 + before + g["lam"]

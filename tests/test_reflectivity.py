@@ -113,7 +113,7 @@ def test_focusing_factor_is_parametrisation_free_and_matches_a_circle():
     (the string property the lit margins use)."""
     scene = make_scene(0.8, rays=1000)
     theta, g = geometry(scene.wall, scene.source, 2, samples=1024)
-    F = focusing(g, scene.source, scene.wall)
+    F = focusing(g, scene.source, scene.wall, inside=True)  # the lamp at (12, 6), R = 40
     drawn = g["drawn"]
     assert np.all(np.isfinite(F["f2d"][drawn])) and np.all(F["f2d"][drawn] > 0)
     for k in range(2):
