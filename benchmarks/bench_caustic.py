@@ -21,7 +21,9 @@ import equinox as eqx
 import numpy as np
 
 import caustic_fit as cf
-from caustic_fit.caustic import theta_grid
+from caustic_fit.optics.caustic import theta_grid
+
+cf.configure()  # float64, one CPU device per core, the compile cache
 
 import jax  # noqa: E402  (after caustic_fit, which sets x64)
 

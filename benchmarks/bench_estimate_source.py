@@ -19,30 +19,34 @@ from pathlib import Path
 CHILD = r"""
 import json, sys, time
 t0 = time.perf_counter()
-from caustic_fit import imageio, io, pipeline, fit, ridges
+import caustic_fit
+from caustic_fit import pipeline, specs
+from caustic_fit.fit import fit_source
+from caustic_fit.photo import read_photo
+from caustic_fit.pipeline.estimate import fit_options, reflectivity_doc
+caustic_fit.configure()
 t1 = time.perf_counter()
 settings = pipeline.load_settings("estimate-source")
-wall = io.wall_from_spec("circle:radius=40")
-lum = imageio.read_photo(sys.argv[1], gamma=2.2)
+wall = specs.wall_from_spec("circle:radius=40")
+lum = read_photo(sys.argv[1], gamma=2.2)
 t2 = time.perf_counter()
-ellipse, pmap, r, points = pipeline.measure(lum, wall, settings)
+m = pipeline.measure(lum, wall, settings)
 t3 = time.perf_counter()
-R = float(wall.mean_radius())
-res = fit.fit_source(points, wall, 2, robust_scale=settings["robust"]["scale"] * R,
-                     **pipeline._fit_options(settings))
+res = fit_source(m.points, wall, 2, fit_options(settings, wall))
 t4 = time.perf_counter()
-refl = pipeline._reflectivity(lum, pmap, wall, res, 2, r, ellipse, res["problem"])
+refl = reflectivity_doc(lum, m, wall, res, 2)
 t5 = time.perf_counter()
 print(json.dumps({"import": t1 - t0, "read": t2 - t1, "outline+ridges": t3 - t2,
                   "fit": t4 - t3, "reflectivity": t5 - t4, "total": t5 - t0,
-                  "converged": res["converged"], "points": len(points)}))
+                  "converged": res.converged, "points": len(m.points)}))
 """
 
 LOAD = r"""
 import json, sys, time
 from pathlib import Path
 import jax
-import caustic_fit  # noqa: F401 (x64 and the cache folder)
+import caustic_fit
+caustic_fit.configure()
 out = []
 for path in Path(sys.argv[1]).glob("*.bin"):
     exported = jax.export.deserialize(bytearray(path.read_bytes()))

@@ -4,8 +4,8 @@ Each wall (model/scenes/cavity/: an ellipse a = 44, b = 36 mm at 25 deg; a Fouri
 order 4 with deformations of about 1% of R = 40 mm) is rendered with the lamp in two
 places (800 px, R = 320 px). The pipeline is given a circle of the wall's true mean
 radius (the size must come from somewhere: the caustic is scale-free) and the family.
-Each photo's source is fitted with the outline's own wall (``cavity_fit.estimate_photo``),
-then the wall jointly over both (``cavity_fit.fit_photos``). Prints the ellipse's axes
+Each photo's source is fitted with the outline's own wall (``pipeline.estimate_cavity_photo``),
+then the wall jointly over both (``pipeline.fit_photos``). Prints the ellipse's axes
 errors, and for both walls the RMS error of the support function (about the wall's
 centre, as a fraction of R) of the outline alone against that of the joint fit (targets:
 axes within 0.2%; Fourier RMS <= 0.1% of R and better than the outline's), with each
@@ -20,7 +20,11 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from caustic_fit import cavity_fit, imageio, io, pipeline, render
+import caustic_fit
+from caustic_fit import pipeline, render, specs
+from caustic_fit.photo import image as imageio
+
+caustic_fit.configure()  # float64, one CPU device per core, the compile cache
 
 
 def support_error(wall, truth, samples=720):
@@ -37,7 +41,7 @@ def main():
                                  ("fourier", 4, ("fourier-1", "fourier-2"))):
         scenes = [render.load_scene(render.scene_path(f"cavity/{n}")) for n in names]
         truth = scenes[0].wall
-        spec = io.wall_from_spec(f"circle:radius={float(truth.mean_radius())!r}")
+        spec = specs.wall_from_spec(f"circle:radius={float(truth.mean_radius())!r}")
         fits = []
         t0 = time.perf_counter()
         with tempfile.TemporaryDirectory() as tmp:
@@ -45,27 +49,27 @@ def main():
                 path = Path(tmp) / f"{name}.png"
                 render.write_image(path, render.render(scene).image, scene)
                 lum = imageio.read_photo(path, gamma=scene.sensor["gamma"])
-                fits.append(cavity_fit.estimate_photo(lum, spec, settings, family, order,
+                fits.append(pipeline.estimate_cavity_photo(lum, spec, settings, family, order,
                                                       scene.bounces, photo=name))
         t1 = time.perf_counter()
         outline_only = [support_error(f.wall, truth) for f in fits]
-        res = cavity_fit.fit_photos(fits, settings)
+        res = pipeline.fit_photos(fits, settings)
         t2 = time.perf_counter()
-        fitted = support_error(res["wall"], truth)
-        print(f"{family}: converged {res['converged']} ({res['message'] or 'ok'}), "
-              f"{res['steps']} steps over {res['tries']} start(s), points on the caustics "
-              + ", ".join(f"{100 * v:.0f}%" for v in res["inliers"])
+        fitted = support_error(res.wall, truth)
+        print(f"{family}: converged {res.converged} ({res.message or 'ok'}), "
+              f"{res.steps} steps over {res.tries} start(s), points on the caustics "
+              + ", ".join(f"{100 * v:.0f}%" for v in res.inliers)
               + "; support RMS error: outline alone "
               + ", ".join(f"{e:.5f}" for e in outline_only)
               + f" R; joint fit {fitted:.5f} R (target <= 0.001 R"
               + (", and below the outline's)" if family == "fourier" else ")"))
         px = float(scenes[0].camera.scale)
         print("  frame scale per photo (+x%: the outline's radius was x% short): "
-              + ", ".join(f"{100 * math.expm1(float(s.log_scale)):+.3f}%" for s in res["sources"])
-              + "; noise " + ", ".join(f"{v * px:.3f}" for v in res["noise"])
+              + ", ".join(f"{100 * math.expm1(float(s.log_scale)):+.3f}%" for s in res.sources)
+              + "; noise " + ", ".join(f"{v * px:.3f}" for v in res.noise)
               + f" px; render + source fits {t1 - t0:.0f} s, joint fit {t2 - t1:.0f} s")
         if family == "ellipse":
-            w = res["wall"]
+            w = res.wall
             da, db = float(w.a) / float(truth.a) - 1, float(w.b) / float(truth.b) - 1
             o = fits[0].wall
             print(f"  axes: fit a {float(w.a):.4f} ({100 * da:+.3f}%), b {float(w.b):.4f} "
@@ -74,7 +78,7 @@ def main():
                   f"{100 * (float(o.b) / float(truth.b) - 1):+.3f}% (target within 0.2%)")
         else:
             print("  coefficients (c2..c4, s2..s4): fit "
-                  + " ".join(f"{v:+.4f}" for v in np.concatenate([res["wall"].c, res["wall"].s]))
+                  + " ".join(f"{v:+.4f}" for v in np.concatenate([res.wall.c, res.wall.s]))
                   + "; truth " + " ".join(f"{v:+.4f}" for v in np.concatenate([truth.c, truth.s])))
 
 

@@ -11,7 +11,11 @@ import argparse
 
 import numpy as np
 
-from caustic_fit import pipeline, roundtrip
+import caustic_fit
+from caustic_fit import pipeline
+from caustic_fit.pipeline import roundtrip
+
+caustic_fit.configure()  # float64, one CPU device per core, the compile cache
 
 
 def main():

@@ -16,7 +16,9 @@ import numpy as np
 
 import caustic_fit as cf
 from caustic_fit import fit
-from caustic_fit.caustic import theta_grid
+from caustic_fit.optics.caustic import theta_grid
+
+cf.configure()  # float64, one CPU device per core, the compile cache
 
 
 def main():
@@ -36,7 +38,7 @@ def main():
         t = time.perf_counter()
         res = fit.fit_source(pts, wall, bounces=1)
         took.append(time.perf_counter() - t)
-        p, s = res["params"], res["sigma"]
+        p, s = res.params, res.sigma
         est.append([float(p.from_angle), float(p.inverse_distance)])
         sig.append([float(s.from_angle), float(s.inverse_distance)])
     est, sig = np.array(est), np.array(sig)

@@ -14,8 +14,12 @@ import argparse
 
 import numpy as np
 
-from caustic_fit import io, outline, render, truth
-from caustic_fit.imageio import to_luminance
+import caustic_fit
+from caustic_fit import render, specs, truth
+from caustic_fit.photo import outline
+from caustic_fit.photo.image import to_luminance
+
+caustic_fit.configure()  # float64, one CPU device per core, the compile cache
 
 
 def main():
@@ -23,7 +27,7 @@ def main():
     ap.add_argument("--rays", type=int, default=None)
     args = ap.parse_args()
     names = ["roundtrip/" + p.stem for p in
-             sorted((io.data_dir("model") / "scenes" / "roundtrip").glob("*.toml"))]
+             sorted((specs.data_dir("model") / "scenes" / "roundtrip").glob("*.toml"))]
     worst_c = worst_a = 0.0
     for name in names + ["demo", "outside-lamp", "sun"]:
         scene = render.load_scene(render.scene_path(name))

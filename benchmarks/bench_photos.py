@@ -19,8 +19,12 @@ import sys
 import tempfile
 from pathlib import Path
 
-from caustic_fit import outline
-from caustic_fit.imageio import read_photo
+import caustic_fit
+from caustic_fit.photo import outline
+from caustic_fit.photo.ellipse import parse_outline
+from caustic_fit.photo.image import read_photo
+
+caustic_fit.configure()  # float64, one CPU device per core, the compile cache
 
 PHOTOS = Path(__file__).resolve().parents[2] / "shared" / "photos"
 MUG_FLOOR_BY_HAND = "537.4,347.6,159.4,146.7,28.2"
@@ -77,7 +81,7 @@ def main():
         print("  " + _strip(r.stdout if r.returncode == 0 else r.stderr, prefixes), flush=True)
     lum = read_photo(PHOTOS / "real-empty-mug-floor.jpg")
     pts, grad, _ = outline._edges(lum)
-    hand = outline.parse_outline(MUG_FLOOR_BY_HAND)
+    hand = parse_outline(MUG_FLOOR_BY_HAND)
     _, cov = outline._support(hand, pts, grad, 1.0)
     cands = outline.ransac_candidates(lum, rounds=30, min_coverage=0.0)
     better = sum(c > cov for _, c in cands)

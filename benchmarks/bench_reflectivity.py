@@ -18,9 +18,12 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
+import caustic_fit
 from caustic_fit import render
-from caustic_fit.imageio import to_luminance
-from caustic_fit.reflectivity import estimate_reflectivity
+from caustic_fit.fit.reflectivity import estimate_reflectivity
+from caustic_fit.photo.image import to_luminance
+
+caustic_fit.configure()  # float64, one CPU device per core, the compile cache
 
 SOURCES = {
     "inside": ({"kind": "point", "x": 12.0, "y": 6.0, "height": 30.0}, 70.0, 0.15),

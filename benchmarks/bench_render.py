@@ -19,7 +19,10 @@ import time
 
 import numpy as np
 
+import caustic_fit
 from caustic_fit import render
+
+caustic_fit.configure()  # float64, one CPU device per core, the compile cache
 
 R, D, H, S, N = 40.0, 70.0, 30.0, (12.0, 6.0), 3
 W = Hpx = 360

@@ -21,7 +21,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the tests' helpers
 
-from caustic_fit import imageio, outline, render, ridges
+import caustic_fit
+from caustic_fit import render
+from caustic_fit.photo import image as imageio
+from caustic_fit.photo import outline, ridges
+
+caustic_fit.configure()  # float64, one CPU device per core, the compile cache
 
 SCENES = {  # name: (width, height, px_per_mm, rays, target)
     "12 MP": (4000, 3000, 30.0, 40_000_000, "<= 1.5 s"),
@@ -63,7 +68,7 @@ def main():
 
 
 def accuracy():
-    from caustic_fit.outline import ImageEllipse
+    from caustic_fit.photo.outline import ImageEllipse
     from tests.synthetic.ridges_roundtrip import evaluate, summary
     from tests.test_ridges import scene_render
 

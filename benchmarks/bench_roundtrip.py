@@ -12,7 +12,11 @@ import math
 
 import numpy as np
 
-from caustic_fit import io, pipeline, roundtrip
+import caustic_fit
+from caustic_fit import pipeline, specs
+from caustic_fit.pipeline import roundtrip
+
+caustic_fit.configure()  # float64, one CPU device per core, the compile cache
 
 
 def summary(rows):
@@ -23,7 +27,7 @@ def summary(rows):
                  f"{np.median(err):.3f} px, max {np.max(err):.3f} px (target <= 0.5, none > 1.5)")
     for kind in ("outside", "sun"):
         group = [r for r in rows if r["scene"].startswith(kind) and "source" in r]
-        da = [abs(roundtrip._angle_error(r["source"]["from_deg"], r["truth"]["from_deg"]))
+        da = [abs(roundtrip.angle_error(r["source"]["from_deg"], r["truth"]["from_deg"]))
               for r in group]
         dq = [abs(r["source"]["inverse_distance"] - r["truth"]["inverse_distance"]) for r in group]
         lines.append(f"{kind}: {len(group)} fitted; azimuth error max {max(da):.4f} deg (target "
@@ -36,7 +40,7 @@ def summary(rows):
                      f"{np.max(np.abs(d)):.3f}, within 0.05 in {np.sum(np.abs(d) <= 0.05)}/"
                      f"{len(refl)}; rms (error / sigma) "
                      f"{math.sqrt(np.mean([(v - t) ** 2 / s ** 2 for t, v, s in refl])):.2f}")
-    z = [abs(roundtrip._angle_error(r["source"]["from_deg"], r["truth"]["from_deg"]))
+    z = [abs(roundtrip.angle_error(r["source"]["from_deg"], r["truth"]["from_deg"]))
          / r["source"]["sigma"]["from_deg"] for r in rows if "source" in r]
     lines.append(f"|error| / sigma of from_deg: median {np.median(z):.2f} (bias included; "
                  "the spread over noise is benchmarks/bench_fit_sigma.py)")
@@ -50,7 +54,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=1)
     args = ap.parse_args()
-    scenes = sorted((io.data_dir("model") / "scenes" / "roundtrip").glob("*.toml"))
+    scenes = sorted((specs.data_dir("model") / "scenes" / "roundtrip").glob("*.toml"))
     rows = roundtrip.run(scenes, pipeline.load_settings("roundtrip"), repeats=args.repeats)
     print(roundtrip.table(rows))
     print(summary(rows))

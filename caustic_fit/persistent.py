@@ -32,8 +32,9 @@ def _environment_digest():
     """A digest of the package's source and the libraries' versions (the trace's inputs
     that are not arguments)."""
     h = hashlib.sha256()
-    for path in sorted(Path(__file__).parent.glob("*.py")):
-        h.update(path.name.encode() + path.read_bytes())
+    root = Path(__file__).parent
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode() + path.read_bytes())
     for name in _LIBRARIES:
         h.update(f"{name}={importlib.metadata.version(name)}".encode())
     h.update(jax.default_backend().encode())

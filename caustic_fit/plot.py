@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from caustic_fit import caustic as model
-from caustic_fit import io
+from caustic_fit import errors, files, specs
+from caustic_fit.optics import caustic as model
 
 _COLORS = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2")
 
@@ -96,13 +96,13 @@ def save_caustic_plot(path, wall, source, result):
 def _save(fig, path):
     plt = _pyplot()
     fig.tight_layout()
-    io.write_atomic(Path(path), lambda f: fig.savefig(f, format="png"))
+    files.write_atomic(Path(path), lambda f: fig.savefig(f, format="png"))
     plt.close(fig)
 
 
 def paper_figure_files():
     """The TOML files of the seed paper's figures, in figure order."""
-    return sorted((io.data_dir("model") / "scenes" / "paper").glob("fig*.toml"))
+    return sorted((specs.data_dir("model") / "scenes" / "paper").glob("fig*.toml"))
 
 
 def load_figure(path):
@@ -110,11 +110,11 @@ def load_figure(path):
     try:
         data = tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError) as err:
-        raise io.InputError(f"cannot read {path}: {err}")
+        raise errors.InputError(f"cannot read {path}: {err}")
     panels = []
     for i, panel in enumerate(data.get("panel", [])):
-        wall = io.wall_from_spec(panel["cavity"])
-        source = io.source_from_spec(panel["source"], wall)
+        wall = specs.wall_from_spec(panel["cavity"])
+        source = specs.source_from_spec(panel["source"], wall)
         optics = panel.get("optics", {})
         panels.append({
             "label": panel.get("label", chr(ord("a") + i)),
@@ -157,7 +157,7 @@ def save_paper_figures(out, samples=4000):
 
 
 def _describe(panel):
-    s = io.source_to_dict(panel["source"], panel["wall"])
+    s = specs.source_to_dict(panel["source"], panel["wall"])
     where = f"S = ({s['x']:g}, {s['y']:g})" if s["kind"] == "point" else f"from {s['from_deg']:g} deg"
     shown = panel["show"] or list(range(1, panel["bounces"] + 1))
     bounces = f"{min(shown)}-{max(shown)}" if len(shown) > 1 else f"{shown[0]}"

@@ -25,8 +25,8 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
-from caustic_fit import caustic as model
-from caustic_fit.render import Orthographic, Pinhole, WallKernel, camera_matrix
+from caustic_fit.optics import caustic as model
+from caustic_fit.render.tracer import Orthographic, Pinhole, WallKernel, camera_matrix
 
 TRUTH_SAMPLES = 2048  # first-hit angles of the model's caustics in the sidecar
 

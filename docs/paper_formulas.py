@@ -22,8 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import caustic_fit as cf
-from caustic_fit.caustic import theta_grid
-from caustic_fit.numerics import cross, dot, unit
+from caustic_fit.optics.caustic import theta_grid
+from caustic_fit.optics.numerics import cross, dot, unit
+
+cf.configure()  # float64, one CPU device per core, the compile cache
 
 
 class PaperEllipse(cf.cavity.AbstractWall):

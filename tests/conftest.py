@@ -7,12 +7,11 @@ from pathlib import Path
 # Before caustic_fit is imported: keep the tests' compiled programs out of the user's cache.
 os.environ.setdefault("CAUSTIC_FIT_CACHE", str(Path(tempfile.gettempdir()) / "caustic-fit-test-jax"))
 
-import jax  # noqa: E402
 import pytest  # noqa: E402
 
-import caustic_fit  # noqa: E402, F401  (switches on x64 and the persistent cache)
+import caustic_fit  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+caustic_fit.configure()  # float64, one CPU device per core, the compile cache above
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 PHOTOS = SHARED / "photos"

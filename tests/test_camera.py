@@ -18,8 +18,9 @@ import cv2
 import numpy as np
 import pytest
 
-from caustic_fit import camera, cli
-from caustic_fit.io import InputError, RunError
+from caustic_fit import cli
+from caustic_fit.errors import InputError, RunError
+from caustic_fit.photo import calibration as camera
 
 W, H = 640, 480
 K_TRUE = np.array([[700.0, 0, 322.0], [0, 700.0, 238.0], [0, 0, 1]])
@@ -179,7 +180,7 @@ def test_undistorted_photo_is_a_pinhole_photo(tmp_path, photos):
     in the undistorted photo lie where an ideal pinhole with K_TRUE puts them (RMS <= 0.15
     px, measured 0.11); without it they are 1.85 px away (RMS; > 1 px asserted: the test
     sees the distortion)."""
-    from caustic_fit import imageio
+    from caustic_fit.photo import image as imageio
 
     board, images, poses = photos
     cam = camera.Camera(K_TRUE, DIST_TRUE, (W, H))

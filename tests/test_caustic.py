@@ -12,10 +12,10 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 import reference as ref
+
 from caustic_fit import Circle, Ellipse, Fourier, Pose, Source, caustics
-from caustic_fit.caustic import theta_grid
+from caustic_fit.optics.caustic import theta_grid
 
 A = 10.0
 SAMPLES = 2000

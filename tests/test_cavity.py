@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from caustic_fit import Circle, Ellipse, Fourier, Pose, check_convex
-from caustic_fit.numerics import safe_arctan2, safe_div, safe_norm, safe_sqrt
+from caustic_fit.optics.numerics import safe_arctan2, safe_div, safe_norm, safe_sqrt
 
 THETA = np.linspace(-np.pi, np.pi, 997, endpoint=False)
 FOURIER = dict(r0=10.0, c=[0.3, 0.1, -0.05], s=[0.1, 0.0, 0.02])

@@ -17,8 +17,8 @@ import pytest
 
 import caustic_fit as cf
 from caustic_fit import fit
-from caustic_fit.caustic import theta_grid
-from caustic_fit.cavity_fit import fit_cavity, shape_of, stack_problems, wall_of
+from caustic_fit.fit.cavity import fit_cavity, shape_of, stack_problems, wall_of
+from caustic_fit.optics.caustic import theta_grid
 
 
 def _photos(truth, start, lamps, frame_scales, points=1000, seed=0):
@@ -31,10 +31,10 @@ def _photos(truth, start, lamps, frame_scales, points=1000, seed=0):
         rng = np.random.default_rng(seed + i)
         pts = pts[rng.choice(len(pts), points, replace=False)]
         pts = (pts + rng.normal(0, 0.03, pts.shape)) * scale
-        r = fit.fit_source(pts, start, bounces=2, samples=360)
-        assert r["converged"], r["message"]
-        problems.append(r["problem"])
-        sources.append(r["params"])
+        r = fit.fit_source(pts, start, 2, fit.SourceFitOptions(samples=360))
+        assert r.converged, r.message
+        problems.append(r.problem)
+        sources.append(r.params)
     return problems, sources
 
 
@@ -82,14 +82,14 @@ def test_fit_cavity_recovers_an_ellipse_from_two_sources():
     start = cf.Ellipse(42.15, 37.9, pose=cf.Pose((0, 0), np.radians(29.5)))
     problems, sources = _photos(truth, start, [(12.0, 6.0), (-8.0, -15.0)], (1.0, 1.004))
     res = fit_cavity(problems, start, sources)
-    assert res["converged"] and res["cost"] <= res["start_cost"]
-    a, b, angle = res["shape"]
+    assert res.converged and res.cost <= res.start_cost
+    a, b, angle = res.shape
     assert abs(a / 42.0 - 1) < 2e-3 and abs(b / 38.0 - 1) < 2e-3
     assert abs(np.degrees(angle) - 30.0) < 0.1
-    assert abs(float(res["wall"].mean_radius()) / float(start.mean_radius()) - 1) < 1e-4
-    scale = [float(np.expm1(s.log_scale)) for s in res["sources"]]
+    assert abs(float(res.wall.mean_radius()) / float(start.mean_radius()) - 1) < 1e-4
+    scale = [float(np.expm1(s.log_scale)) for s in res.sources]
     assert abs((1 + scale[1]) / (1 + scale[0]) - 1.004) < 5e-4
-    assert np.all(res["shape_sigma"] > 0) and np.all(np.isfinite(res["shape_sigma"]))
+    assert np.all(res.shape_sigma > 0) and np.all(np.isfinite(res.shape_sigma))
 
 
 @pytest.mark.slow  # about 4 minutes on 2 cores, most of it compiling the Fourier solvers
@@ -106,13 +106,13 @@ def test_fit_cavity_recovers_a_fourier_wall_from_two_sources():
     start = cf.Fourier(40.0, [0.3, 0.0, 0.0], [-0.2, 0.0, 0.0])
     problems, sources = _photos(truth, start, [(14.0, -6.0), (-10.0, 12.0)], (1.0, 0.995))
     res = fit_cavity(problems, start, sources)
-    assert res["converged"] and res["cost"] <= res["start_cost"], res["message"]
-    before, after = support_error(start, truth), support_error(res["wall"], truth)
+    assert res.converged and res.cost <= res.start_cost, res.message
+    before, after = support_error(start, truth), support_error(res.wall, truth)
     assert before > 5e-3
     assert after < 1e-3 and after < before / 10
-    assert np.all(res["inliers"] > 0.95)  # the caustics pass through the points
-    assert abs(float(np.expm1(res["sources"][1].log_scale)) + 0.005) < 5e-4  # in the frame
-    assert np.all(res["shape_sigma"] > 0) and np.all(np.isfinite(res["shape_sigma"]))
+    assert np.all(res.inliers > 0.95)  # the caustics pass through the points
+    assert abs(float(np.expm1(res.sources[1].log_scale)) + 0.005) < 5e-4  # in the frame
+    assert np.all(res.shape_sigma > 0) and np.all(np.isfinite(res.shape_sigma))
 
 
 @pytest.mark.slow  # about two minutes on 2 cores: two renders, two source fits, the joint fit

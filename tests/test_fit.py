@@ -12,7 +12,7 @@ import pytest
 
 import caustic_fit as cf
 from caustic_fit import fit
-from caustic_fit.caustic import theta_grid
+from caustic_fit.optics.caustic import theta_grid
 
 
 # The two suns: their fits land at q = -0.0008 and +0.0009 (sigma 0.013); the first is
@@ -27,9 +27,9 @@ def test_fit_recovers_a_known_source(from_angle, inverse_distance):
     rng = np.random.default_rng(7)
     points = clean[rng.choice(len(clean), 600, replace=False)] + rng.normal(0, 0.3, (600, 2))
     res = fit.fit_source(points, wall, bounces=1)
-    p, s = res["params"], res["sigma"]
-    assert res["converged"] and res["cost"] <= res["start_cost"]
-    assert 0.25 < res["noise"] < 0.35  # the residual scale the data show: the noise
+    p, s = res.params, res.sigma
+    assert res.converged and res.cost <= res.start_cost
+    assert 0.25 < res.noise < 0.35  # the residual scale the data show: the noise
     assert abs(float(p.from_angle) - from_angle) < 4 * float(s.from_angle)
     assert abs(float(p.inverse_distance) - inverse_distance) < 4 * float(s.inverse_distance)
     assert float(s.from_angle) < 1e-3 and float(s.inverse_distance) < 2e-2  # not blown up

@@ -10,8 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from caustic_fit import cli, imageio
-from caustic_fit.io import InputError
+from caustic_fit import cli
+from caustic_fit.errors import InputError
+from caustic_fit.photo import image as imageio
 
 
 def srgb_to_linear(c):

@@ -3,9 +3,12 @@
 import numpy as np
 import pytest
 
-from caustic_fit import outline, render, truth
-from caustic_fit.imageio import to_luminance
-from caustic_fit.io import InputError
+from caustic_fit import render, truth
+from caustic_fit.errors import InputError
+from caustic_fit.photo import outline
+from caustic_fit.photo.ellipse import parse_outline
+from caustic_fit.photo.image import to_luminance
+from caustic_fit.photo.plane import plane_map
 
 
 @pytest.fixture(scope="module")
@@ -55,14 +58,14 @@ def test_outline_on_roundtrip_renders(name):
                                           ("a,b,c,d,e", "five numbers")])
 def test_parse_outline_errors(text, message):
     with pytest.raises(InputError, match=message):
-        outline.parse_outline(text)
+        parse_outline(text)
 
 
 def test_plane_map_sends_the_footprint_onto_the_outline():
-    from caustic_fit.io import wall_from_spec
+    from caustic_fit.specs import wall_from_spec
 
     e = outline.ImageEllipse.make((300, 200), (160, 120), 30)
-    m = outline.plane_map(e, wall_from_spec("ellipse:a=40,b=30,angle_deg=-30"))
+    m = plane_map(e, wall_from_spec("ellipse:a=40,b=30,angle_deg=-30"))
     th = np.linspace(0, 2 * np.pi, 50)
     R = np.radians(-30)
     xy = np.stack([40 * np.cos(th) * np.cos(R) - 30 * np.sin(th) * np.sin(R),
@@ -234,7 +237,7 @@ def test_multibounce_render_outline_is_the_floor_seam(photos_dir):
     v = 314 on column 1023). 3 px: the seam is no exact ellipse (an ellipse through its
     top misses its sides by a few px), and its hidden near quarter leaves the fit free
     there."""
-    from caustic_fit.imageio import read_photo
+    from caustic_fit.photo.image import read_photo
 
     lum = read_photo(photos_dir / "render-photonmap-ring-multibounce.png")
     plane, rim = outline.find_outlines(lum)
@@ -252,7 +255,7 @@ def test_multibounce_render_outline_is_the_floor_seam(photos_dir):
 def test_no_seam_in_photos_without_one(photos_dir, name):
     """The two photographs (../shared/photos) have no floor seam: below their rims the seam
     search finds nothing it accepts (rather than a wrong outline)."""
-    from caustic_fit.imageio import read_photo
+    from caustic_fit.photo.image import read_photo
 
     lum = read_photo(photos_dir / name)
     _, rim = outline.find_outlines(lum)

@@ -42,8 +42,8 @@ def installed(wheel, tmp_path):
 
 def test_installed_package_finds_its_model_files_from_any_folder(installed):
     target, elsewhere = installed
-    code = ("import caustic_fit.io as io; w = io.wall_from_spec('cup-4cm'); "
-            "print(io.data_dir('model'), float(w.radius))")
+    code = ("from caustic_fit import specs; w = specs.wall_from_spec('cup-4cm'); "
+            "print(specs.data_dir('model'), float(w.radius))")
     proc = subprocess.run([sys.executable, "-c", code], cwd=elsewhere, capture_output=True,
                           text=True, env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"})
     assert proc.returncode == 0, proc.stderr
@@ -57,7 +57,7 @@ def test_demo_runs_from_the_installed_wheel_in_any_folder(installed):
     target, elsewhere = installed
     env = {"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin",
            "CAUSTIC_FIT_CACHE": os.environ["CAUSTIC_FIT_CACHE"]}
-    proc = subprocess.run([sys.executable, "-m", "caustic_fit.cli", "demo"], cwd=elsewhere,
+    proc = subprocess.run([sys.executable, "-m", "caustic_fit", "demo"], cwd=elsewhere,
                           capture_output=True, text=True, env=env)
     assert proc.returncode == 0, proc.stderr
     assert (elsewhere / "demo.png").is_file() and (elsewhere / "demo-overlay.png").is_file()

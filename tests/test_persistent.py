@@ -13,6 +13,8 @@ import jax.numpy as jnp, numpy as np, optimistix as optx
 import caustic_fit as cf
 from caustic_fit.persistent import persistent
 
+cf.configure()
+
 traced = []
 
 @persistent

@@ -3,6 +3,7 @@
 The reference is the renderer's scene (its source position), never the fit itself.
 """
 
+import dataclasses
 import json
 import math
 
@@ -11,7 +12,7 @@ import pytest
 
 from caustic_fit import pipeline, render
 from caustic_fit.cli import main
-from caustic_fit.io import InputError
+from caustic_fit.errors import InputError
 
 # The interior-lamp benchmark scene (R = 260 px, 600 x 600 px, three bounces), with
 # fewer rays: enough for a ridge scatter of a few tenths of a px.
@@ -114,9 +115,9 @@ def test_pipeline_files_are_checked(tmp_path, text, message):
 @pytest.mark.parametrize("name", pipeline.PIPELINES)
 def test_every_pipeline_file_has_every_setting(name):
     settings = pipeline.load_settings(name)
-    assert set(settings) >= {"extraction", "model", "starts", "solver", "robust", "frame",
-                             "reflectivity"}
-    assert np.all(np.diff(settings["starts"]["inverse_distances"]) > 0)
+    assert {f.name for f in dataclasses.fields(settings)} >= {
+        "extraction", "model", "starts", "solver", "robust", "frame", "reflectivity"}
+    assert np.all(np.diff(settings.starts.inverse_distances) > 0)
 
 
 def test_roundtrip_prints_truth_against_estimate(capsys, tmp_path):

@@ -1,11 +1,13 @@
-"""The plane's homography in oblique views (outline.plane_homography) against the
+"""The plane's homography in oblique views (plane_homography) against the
 render's sidecar truth: its camera's ``plane_homography`` and intrinsics."""
 
 import numpy as np
 import pytest
 
-from caustic_fit import outline, render, truth
-from caustic_fit.imageio import to_luminance
+from caustic_fit import render, truth
+from caustic_fit.photo import outline
+from caustic_fit.photo.image import to_luminance
+from caustic_fit.photo.plane import PlaneMap, circle_poses, plane_homography, pose_homography
 
 
 def oblique_scene(tilt_deg, focal_px=900.0, distance=300.0):
@@ -31,7 +33,7 @@ def ellipse(doc):
 def errors(pmap, H_true, R):
     """Max pixel error of cavity points over the plane's disc, and max plane error / R."""
     xy = disc_points(R)
-    px = outline.PlaneMap(np.asarray(H_true), "truth").to_image(xy)
+    px = PlaneMap(np.asarray(H_true), "truth").to_image(xy)
     return (np.abs(pmap.to_image(xy) - px).max(),
             np.abs(pmap.to_plane(px) - xy).max() / R)
 
@@ -49,11 +51,11 @@ def test_homography_from_the_true_outline(tilt):
     plane = ellipse(truth.outline(scene, 0.0)["ellipse"])
     rim = ellipse(truth.outline(scene, scene.wall_height)["ellipse"])
     for r in (rim, None):
-        px, rel = errors(outline.plane_homography(plane, scene.wall, K, r), H, 40.0)
+        px, rel = errors(plane_homography(plane, scene.wall, K, r), H, 40.0)
         assert px < 0.01 and rel < 1e-5
-    both = [outline._pose_homography(K, u, c, np.zeros(2))
-            for u, c in outline.circle_poses(plane, K, 40.0)]
-    assert max(errors(outline.PlaneMap(h, "homography"), H, 40.0)[0] for h in both) > 5.0
+    both = [pose_homography(K, u, c, np.zeros(2))
+            for u, c in circle_poses(plane, K, 40.0)]
+    assert max(errors(PlaneMap(h, "homography"), H, 40.0)[0] for h in both) > 5.0
 
 
 def test_circle_poses_contain_the_true_pose():
@@ -65,7 +67,7 @@ def test_circle_poses_contain_the_true_pose():
     cam = truth.camera_dict(scene)
     Rwc = cv2.Rodrigues(np.array(cam["rvec"]))[0]
     plane = ellipse(truth.outline(scene, 0.0)["ellipse"])
-    poses = outline.circle_poses(plane, np.array(cam["K"]), 40.0)
+    poses = circle_poses(plane, np.array(cam["K"]), 40.0)
     best = min(np.abs(u - Rwc[:, 2]).max() + np.abs(c - cam["tvec"]).max() / 300
                for u, c in poses)
     assert best < 1e-5
@@ -89,26 +91,27 @@ def test_oblique_render_outline_and_homography(oblique_render):
     t = ellipse(doc["outline"]["plane"]["ellipse"])
     assert np.hypot(*np.subtract(plane.center, t.center)) < 1.0
     assert rim is not None
-    pmap = outline.plane_homography(plane, scene.wall, np.array(doc["camera"]["K"]), rim)
+    pmap = plane_homography(plane, scene.wall, np.array(doc["camera"]["K"]), rim)
     px, rel = errors(pmap, doc["camera"]["plane_homography"], 40.0)
     print(plane, t, px, rel)
     assert px < 1.0 and rel < 0.01
 
 
 def test_plane_homography_refuses_a_non_circular_wall():
-    from caustic_fit.io import InputError, wall_from_spec
+    from caustic_fit.errors import InputError
+    from caustic_fit.specs import wall_from_spec
 
     e = outline.ImageEllipse.make((400, 300), (120, 100), 0)
     with pytest.raises(InputError, match="circular"):
-        outline.plane_homography(e, wall_from_spec("ellipse:a=40,b=30"), np.eye(3))
+        plane_homography(e, wall_from_spec("ellipse:a=40,b=30"), np.eye(3))
 
 
 def test_photo_ridges_maps_an_oblique_view_by_its_homography(oblique_render):
-    """The photo commands' path (``ridges.photo_ridges``): with a camera the oblique view
+    """The photo commands' path (``pipeline.measure.photo_ridges``): with a camera the oblique view
     gets the plane's homography (within the 1 px of the test above); without one, the
     affine map of a top-down view, which is off by far more across this tilted plane."""
-    from caustic_fit.camera import Camera
-    from caustic_fit.ridges import photo_ridges
+    from caustic_fit.photo.calibration import Camera
+    from caustic_fit.pipeline.measure import photo_ridges
 
     scene, lum, doc = oblique_render
     cam = Camera(np.array(doc["camera"]["K"]), np.zeros(5), lum.shape[::-1])
@@ -126,8 +129,8 @@ def test_photo_ridges_predicts_a_floor_the_candidates_miss():
     the rim band's inner edge (more than 10 px from the floor's centre). With the camera, ``photo_ridges`` predicts the floor from the rim's pose
     (``outline.floor_below_rim``): its centre within 1 px of the sidecar's, and the
     homography within 1 px over the plane's disc, as from the found floor above."""
-    from caustic_fit.camera import Camera
-    from caustic_fit.ridges import photo_ridges
+    from caustic_fit.photo.calibration import Camera
+    from caustic_fit.pipeline.measure import photo_ridges
 
     scene = oblique_scene(32.0)
     res = render.render(scene, rays=6_000_000)

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from caustic_fit import render
-from caustic_fit.imageio import to_luminance
-from caustic_fit.reflectivity import estimate_reflectivity, focusing, geometry, lamp_weight
+from caustic_fit.fit.reflectivity import estimate_reflectivity, focusing, geometry, lamp_weight
+from caustic_fit.photo.image import to_luminance
 
 
 def make_scene(r, bounces=2, rays=20_000_000, seed=3):

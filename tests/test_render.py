@@ -17,7 +17,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 import caustic_fit
-from caustic_fit import cli, io, render, truth
+from caustic_fit import cli, render, specs, truth
 from tests.synthetic.ridges import ridge_offsets
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,7 +74,7 @@ WALLS = [
 def test_kernel_exits_match_the_model_walls(spec):
     """The renderer's float64 exits agree with the model's ``exit`` to 1e-9 mm, and its
     chords end on the wall (signed distance < 1e-9 mm), for starts inside and on the wall."""
-    wall = io.wall_from_spec(spec)
+    wall = specs.wall_from_spec(spec)
     k = render.WallKernel.from_wall(wall, dtype=jnp.float64)
     rng = np.random.default_rng(0)
     n = 4000
@@ -116,7 +116,7 @@ def test_kernel_exits_match_the_model_walls(spec):
 
 def test_float32_kernels_are_accurate_to_a_thousandth_of_a_pixel():
     """The tracer runs in float32: its exits stay within 2e-3 mm (< 0.02 px at 8 px/mm)."""
-    wall = io.wall_from_spec(WALLS[2])
+    wall = specs.wall_from_spec(WALLS[2])
     k32 = render.WallKernel.from_wall(wall)
     k64 = render.WallKernel.from_wall(wall, dtype=jnp.float64)
     rng = np.random.default_rng(1)
@@ -397,36 +397,43 @@ def _imports(path):
     return names
 
 
+def _module_file(package, name):
+    """The source file of module ``name`` (``caustic_fit.a.b``), or None."""
+    path = package.joinpath(*name.split(".")[1:])
+    if path.with_suffix(".py").is_file():
+        return path.with_suffix(".py")
+    return path / "__init__.py" if (path / "__init__.py").is_file() else None
+
+
 def test_renderer_imports_nothing_from_the_envelope_code():
-    """render.py and every caustic_fit module it imports (transitively) never import
-    caustic_fit.caustic; the one import of caustic_fit.truth (for the sidecar, in the
-    command) is the only way to the model, and truth is not imported by the forward model."""
+    """Every module of caustic_fit.render, and every caustic_fit module they import
+    (transitively), never imports caustic_fit.optics.caustic nor caustic_fit.truth (the
+    sidecar, which the command adds)."""
     package = ROOT / "caustic_fit"
-    seen, todo = set(), ["caustic_fit.render"]
+    seen = set()
+    todo = [f"caustic_fit.render.{p.stem}" for p in (package / "render").glob("*.py")]
     while todo:
         mod = todo.pop()
         if mod in seen:
             continue
         seen.add(mod)
-        for name in _imports(package / (mod.split(".", 1)[1] + ".py")):
-            parts = name.split(".")
-            if parts[0] != "caustic_fit" or len(parts) < 2:
+        path = _module_file(package, mod)
+        for name in _imports(path):
+            if name.split(".")[0] != "caustic_fit" or name == "caustic_fit":
                 continue
-            target = parts[1]
-            assert target != "caustic", f"{mod} imports the envelope code ({name})"
-            if target == "truth":
-                assert mod == "caustic_fit.render"
-                continue
-            if (package / f"{target}.py").is_file():
-                todo.append(f"caustic_fit.{target}")
-    assert "caustic_fit.cavity" in seen and "caustic_fit.truth" not in seen
-    text = (package / "render.py").read_text()
-    assert "import_module" not in text and "__import__" not in text
+            assert not name.startswith("caustic_fit.optics.caustic"), (
+                f"{mod} imports the envelope code ({name})")
+            assert not name.startswith("caustic_fit.truth"), f"{mod} imports the truth ({name})"
+            if _module_file(package, name) is not None:
+                todo.append(name)
+        text = path.read_text()
+        assert "import_module" not in text and "__import__" not in text
+    assert "caustic_fit.optics.wall" in seen
 
 
 def test_forward_model_runs_with_the_envelope_code_disabled(monkeypatch):
     """Every function of caustic_fit.caustic raises; the render still works."""
-    import caustic_fit.caustic as model
+    import caustic_fit.optics.caustic as model
 
     def boom(*a, **k):
         raise AssertionError("the renderer called the envelope code")

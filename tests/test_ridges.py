@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from caustic_fit import cli, render, truth
-from caustic_fit.imageio import to_luminance
-from caustic_fit.outline import ImageEllipse
-from caustic_fit.ridges import extract_ridges, wall_band_px
+from caustic_fit.photo.image import to_luminance
+from caustic_fit.photo.outline import ImageEllipse
+from caustic_fit.photo.ridges import extract_ridges, wall_band_px
 from tests.synthetic.ridges_roundtrip import evaluate, summary
 
 
@@ -142,7 +142,7 @@ def test_best_scale_blocks_match_whole_image_filters():
     (Gaussian, then central-difference Hessian), also at masked pixels on the border."""
     import cv2
 
-    from caustic_fit import ridges
+    from caustic_fit.photo import ridges
 
     rng = np.random.default_rng(2)
     img = cv2.GaussianBlur(rng.random((150, 230), dtype=np.float32), (0, 0), 1.0)

@@ -32,7 +32,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from caustic_fit.io import InputError, RunError, parse_spec, write_atomic
+from caustic_fit.errors import InputError, RunError
+from caustic_fit.files import write_atomic
+from caustic_fit.specs import parse_spec
 
 MAX_RMS_PX = 1.0  # default refusal threshold of the calibration
 
@@ -194,43 +196,3 @@ def calibrate(images, board, max_rms=MAX_RMS_PX, names=None):
     if not rms <= max_rms:
         raise RunError(f"calibration RMS reprojection error {rms:.3f} px exceeds {max_rms} px")
     return Camera(K, dist.ravel(), (w, h), float(rms))
-
-
-def add_command(sub):
-    """Add ``caustic-fit calibrate BOARD_PHOTOS... --board SPEC -o camera.toml``."""
-    p = sub.add_parser(
-        "calibrate", help="calibrate a camera from ChArUco board photos",
-        description="Intrinsics and distortion from photos of a ChArUco board (OpenCV 5); "
-        "refuses (exit 1) when the RMS reprojection error is above --max-rms.")
-    p.add_argument("photos", nargs="+", metavar="BOARD_PHOTO")
-    p.add_argument("--board", required=True, metavar="SPEC",
-                   help="charuco:squares_x=7,squares_y=5,square=30,marker=22[,dict=DICT_5X5_100]")
-    p.add_argument("-o", "--output", required=True, metavar="camera.toml",
-                   help="camera file (.toml, or .yml/.yaml/.xml for OpenCV FileStorage)")
-    p.add_argument("--max-rms", type=float, default=MAX_RMS_PX, metavar="PX")
-    p.add_argument("--json", metavar="PATH", help="write the result as JSON ('-': stdout)")
-    p.set_defaults(func=run_calibrate)
-
-
-def run_calibrate(args):
-    """Run ``caustic-fit calibrate``; returns the exit code."""
-    from caustic_fit import imageio, io
-
-    board = board_from_spec(args.board)
-    images = []
-    for path in args.photos:
-        code = imageio.decode(path)
-        if code.ndim == 3:
-            code = cv2.cvtColor(code, cv2.COLOR_BGR2GRAY)
-        if code.dtype != np.uint8:
-            code = cv2.normalize(code, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
-        images.append(code)
-    cam = calibrate(images, board, args.max_rms, names=args.photos)
-    save_camera(cam, args.output)
-    doc = {"rms_px": cam.rms_px, "K": cam.K.tolist(), "dist": cam.dist.tolist(),
-           "width": cam.size[0], "height": cam.size[1], "camera": str(args.output)}
-    if args.json:
-        io.write_json(doc, args.json)
-    print(f"{args.output}: RMS reprojection error {cam.rms_px:.3f} px, fx {cam.K[0, 0]:.2f}, "
-          f"fy {cam.K[1, 1]:.2f} px")
-    return 0

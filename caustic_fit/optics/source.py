@@ -15,7 +15,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from caustic_fit.numerics import safe_arctan2, safe_div, safe_norm, unit
+from caustic_fit.optics.numerics import safe_arctan2, safe_div, safe_norm, unit
 
 
 class Source(eqx.Module):

@@ -8,7 +8,7 @@ RGBA), turns the picture upright as its EXIF orientation says, undoes the transf
 later step works on that float32 image; nothing converts it again.
 
 Failure: an unreadable file, an image that is empty or too small, or a bad option raise
-``caustic_fit.io.InputError`` with one line that names the file (exit code 2).
+``caustic_fit.errors.InputError`` with one line that names the file (exit code 2).
 """
 
 from pathlib import Path
@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from caustic_fit.io import InputError
+from caustic_fit.errors import InputError
 
 SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".webp")
 MIN_SIZE = 16  # px: smaller than this no outline or ridge can be measured

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from caustic_fit.numerics import cross, dot, perp, safe_arctan2, safe_div, safe_sqrt, unit
+from caustic_fit.optics.numerics import cross, dot, perp, safe_arctan2, safe_div, safe_sqrt, unit
 
 # The bracketed Newton iteration stops once no angle moves by more than the tolerance
 # (or after the step limit, which bisection alone would meet to 1e-12 rad); the two

@@ -13,13 +13,17 @@ from pathlib import Path
 
 import numpy as np
 
-from caustic_fit import io
+from caustic_fit.errors import InputError, RunError
+from caustic_fit.photo.image import read_photo
+from caustic_fit.pipeline.estimate import estimate_photo
+from caustic_fit.pipeline.measure import px_per_unit
+from caustic_fit.render import load_scene, render, scene_path, write_image
+
+__all__ = ["angle_error", "one", "run", "scene_file", "table", "truth_of"]
 
 
 def scene_file(name):
     """A scene TOML path, or a name in model/scenes (``demo``, ``roundtrip/interior-01``)."""
-    from caustic_fit.render import scene_path
-
     return scene_path(str(name))
 
 
@@ -43,57 +47,59 @@ def one(path, settings, seed=None, rays=None, photo=None, keep=False):
     Returns:
         the row (a dict; see ``table``), and the ``PhotoFit`` when ``keep``.
     """
-    from caustic_fit import imageio, pipeline, render
-
-    scene = render.load_scene(path)
+    scene = load_scene(path)
     started = time.perf_counter()
-    shot = render.render(scene, rays=rays, seed=seed)
+    shot = render(scene, rays=rays, seed=seed)
     rendered = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         file = Path(photo) if photo is not None else Path(tmp) / "render.png"
-        render.write_image(file, shot.image, scene)
-        lum = imageio.read_photo(file, gamma=scene.sensor["gamma"])
+        write_image(file, shot.image, scene)
+        lum = read_photo(file, gamma=scene.sensor["gamma"])
     row = {"scene": Path(path).stem, "seed": shot.seed, "truth": truth_of(scene),
            "render_s": rendered - started}
     try:
-        pf = pipeline.estimate_photo(lum, scene.wall, settings, scene.bounces, photo=path)
-    except (io.RunError, io.InputError) as err:
+        pf = estimate_photo(lum, scene.wall, settings, scene.bounces, photo=path)
+    except (RunError, InputError) as err:
         row.update(converged=False, error=str(err))
         return (row, None) if keep else row
     row["fit_s"] = time.perf_counter() - rendered
     doc = pf.doc
     row.update(converged=doc["fit"]["converged"], message=doc["fit"]["message"],
                source=doc["source"], reflectivity=doc["reflectivity"],
-               rms_px=doc["fit"]["rms_px"], px_per_mm=pipeline.px_per_unit(pf.plane_map))
+               rms_px=doc["fit"]["rms_px"], px_per_mm=px_per_unit(pf.plane_map))
     t, s = row["truth"], doc["source"]
     if t["xy"] is not None and s["x"] is not None:
         row["position_error_px"] = math.hypot(s["x"] - t["xy"][0], s["y"] - t["xy"][1]) * row["px_per_mm"]
     return (row, pf) if keep else row
 
 
-def run(scenes, settings, repeats=1, rays=None):
+def run(scenes, settings, repeats=1, rays=None, done=None):
     """Round trips of every scene, ``repeats`` times with seeds seed, seed + 1, ...
+
+    Arguments:
+        scenes: scene files or names. settings: ``load_settings("roundtrip")``.
+        repeats: renders per scene. rays: override the scenes' ray counts.
+        done: called as ``done(label)`` after each round trip (a progress bar), or None.
 
     Returns:
         list of rows (``one``), a failed render or fit recorded in its row.
-    """
-    from caustic_fit import render
-    from caustic_fit.pipeline import _progress
 
+    Raises:
+        InputError: a scene that does not load (every scene is checked first).
+    """
     paths = [scene_file(s) for s in scenes]
-    base = [render.load_scene(p).seed for p in paths]  # validates every scene first
+    base = [load_scene(p).seed for p in paths]  # validates every scene first
     rows = []
-    with _progress(len(paths) * repeats, "roundtrip") as bar:
-        task = bar.add_task("", total=len(paths) * repeats)
-        for path, seed in zip(paths, base):
-            for k in range(repeats):
-                bar.update(task, description=f"{Path(path).stem} #{k + 1}")
-                rows.append(one(path, settings, seed=seed + k, rays=rays))
-                bar.advance(task)
+    for path, seed in zip(paths, base):
+        for k in range(repeats):
+            rows.append(one(path, settings, seed=seed + k, rays=rays))
+            if done is not None:
+                done(f"{Path(path).stem} #{k + 1}")
     return rows
 
 
-def _angle_error(a, b):
+def angle_error(a, b):
+    """a - b in degrees, wrapped to [-180, 180)."""
     return (a - b + 180.0) % 360.0 - 180.0
 
 
@@ -109,7 +115,7 @@ def table(rows):
             lines.append(f"{r['scene']:<22} {r['seed']:>4}  {r.get('error', 'failed')}")
             continue
         s, sg = r["source"], r["source"]["sigma"]
-        zf = _angle_error(s["from_deg"], t["from_deg"]) / max(sg["from_deg"], 1e-300)
+        zf = angle_error(s["from_deg"], t["from_deg"]) / max(sg["from_deg"], 1e-300)
         zq = (s["inverse_distance"] - t["inverse_distance"]) / max(sg["inverse_distance"], 1e-300)
         refl = r["reflectivity"]
         rtxt = (f"{refl['value']:.3f} +- {refl['sigma']:.3f}" if refl and refl["value"] is not None

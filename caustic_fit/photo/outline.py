@@ -1,4 +1,4 @@
-"""The outline of the caustic plane in a photo, and the map from pixels to the cavity frame.
+"""The outline of the caustic plane in a photo: an ellipse found among the image's edges.
 
 The caustic plane (the cup floor or the liquid surface) meets the wall along a closed
 curve; its image is (close to) an ellipse. ``find_outline`` finds it robustly:
@@ -37,11 +37,7 @@ its wall along a 1-2 px dark line, lost in the reduced copy. ``seam_below_rim`` 
 searches the rim's shape scaled and moved along its minor axis on the full image, and
 ``refine(..., seam=True)`` follows the line's darkest point instead of a gradient.
 
-``plane_map`` turns the outline and the cavity spec into ``PlaneMap``: an affine map (a
-top-down or distant view). With a calibrated camera, ``plane_homography`` gives the
-plane's homography from the outline of a circular cavity (``circle_poses``: the closed-form
-pose of a circle from its image conic, the two-fold ambiguity resolved with the rim that
-``find_outlines`` returns).
+The map from pixels to the cavity frame is in ``caustic_fit.photo.plane``.
 
 Accuracy on renders: on an exactly antialiased disc ``refine`` is within 0.05 px. The
 renders' floor edge is not antialiased like a camera's (floor pixels by the wall miss the
@@ -55,100 +51,19 @@ Angles of image ellipses follow OpenCV: ``angle_deg`` is the direction of the ma
 1), ``InputError`` for a malformed ``--outline`` (exit 2).
 """
 
-import dataclasses
 import math
 
 import cv2
 import numpy as np
 
-from caustic_fit.io import InputError, RunError
+from caustic_fit.errors import RunError
+from caustic_fit.photo.ellipse import ImageEllipse
+from caustic_fit.photo.plane import circle_image, circle_poses
 
 WORK_PX = 800  # the longest side of the copy the RANSAC search runs on
 SECTORS = 72
 NO_OUTLINE = ("no outline of a cup floor or liquid surface found ({}); give it with "
               "--outline cx,cy,a,b,angle")
-
-
-@dataclasses.dataclass(frozen=True)
-class ImageEllipse:
-    """An ellipse in pixels: centre (u, v), semi-axes a >= b, major-axis angle (deg, OpenCV)."""
-
-    center: tuple
-    axes: tuple
-    angle_deg: float
-
-    @classmethod
-    def make(cls, center, axes, angle_deg):
-        a, b = float(axes[0]), float(axes[1])
-        ang = float(angle_deg)
-        if b > a:
-            a, b, ang = b, a, ang + 90.0
-        return cls((float(center[0]), float(center[1])), (a, b), (ang + 90.0) % 180.0 - 90.0)
-
-    @classmethod
-    def from_cv(cls, box):
-        (cu, cv), (w, h), ang = box
-        return cls.make((cu, cv), (w / 2, h / 2), ang)
-
-    def scaled(self, k, shift=0.0):
-        """This ellipse scaled by ``k`` about its centre and moved ``shift`` px along its
-        minor axis (toward +v at angle 0): the image of the same wall curve farther away."""
-        t = math.radians(self.angle_deg)
-        return ImageEllipse.make((self.center[0] - shift * math.sin(t),
-                                  self.center[1] + shift * math.cos(t)),
-                                 (self.axes[0] * k, self.axes[1] * k), self.angle_deg)
-
-    def to_dict(self):
-        return {"center_px": list(self.center), "axes_px": list(self.axes),
-                "angle_deg": self.angle_deg}
-
-    def local(self, uv):
-        """(..., 2) pixels -> coordinates along the major and minor axes, unscaled."""
-        t = math.radians(self.angle_deg)
-        du = np.asarray(uv)[..., 0] - self.center[0]
-        dv = np.asarray(uv)[..., 1] - self.center[1]
-        return du * math.cos(t) + dv * math.sin(t), -du * math.sin(t) + dv * math.cos(t)
-
-    def gauge(self, uv):
-        """sqrt((x/a)^2 + (y/b)^2): < 1 inside, 1 on the ellipse."""
-        x, y = self.local(uv)
-        return np.hypot(x / self.axes[0], y / self.axes[1])
-
-    def points(self, n=720):
-        """(n, 2) pixels on the ellipse and (n, 2) unit outward normals."""
-        s = np.linspace(0, 2 * np.pi, n, endpoint=False)
-        a, b = self.axes
-        t = math.radians(self.angle_deg)
-        c, sn = math.cos(t), math.sin(t)
-        x, y = a * np.cos(s), b * np.sin(s)
-        nx, ny = np.cos(s) / a, np.sin(s) / b
-        nn = np.hypot(nx, ny)
-        p = np.stack([self.center[0] + x * c - y * sn, self.center[1] + x * sn + y * c], 1)
-        n_ = np.stack([(nx * c - ny * sn) / nn, (nx * sn + ny * c) / nn], 1)
-        return p, n_
-
-    def mask(self, shape, shrink_px=0.0):
-        """(H, W) bool: inside the ellipse shrunk by ``shrink_px`` (the wall band)."""
-        a, b = self.axes[0] - shrink_px, self.axes[1] - shrink_px
-        out = np.zeros(shape, np.uint8)
-        if a > 0 and b > 0:
-            cv2.ellipse(out, ((self.center[0], self.center[1]), (2 * a, 2 * b), self.angle_deg),
-                        1, -1)
-        return out.view(bool)  # 0/1 bytes: no copy of a 12 MP mask
-
-
-def parse_outline(text):
-    """``"cx,cy,a,b,angle_deg"`` (pixels, degrees) -> ``ImageEllipse``; ``InputError`` if bad."""
-    parts = [p.strip() for p in str(text).split(",")]
-    try:
-        vals = [float(p) for p in parts]
-    except ValueError:
-        vals = []
-    if len(vals) != 5 or not all(math.isfinite(v) for v in vals):
-        raise InputError(f"--outline {text!r}: expected cx,cy,a,b,angle_deg (five numbers)")
-    if vals[2] <= 0 or vals[3] <= 0:
-        raise InputError(f"--outline {text!r}: the semi-axes a and b must be > 0")
-    return ImageEllipse.make(vals[:2], vals[2:4], vals[4])
 
 
 def _conic_params(C):
@@ -677,161 +592,6 @@ def find_outlines(lum, cavity_aspect=1.0, rng=None, rounds=8):
     return plane, (None if rim == pick else rim)
 
 
-# ---------------------------------------------------------------------------------------
-# Pixels <-> cavity frame
-# ---------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class PlaneMap:
-    """Map between pixels (u, v) and the cavity frame (x, y) of the caustic plane.
-
-    ``H`` (3 x 3) sends (x, y, 1) to (u, v, 1) up to scale; affine when its last row is
-    (0, 0, 1). ``kind`` is "affine" or "homography".
-    """
-
-    H: np.ndarray
-    kind: str
-
-    def to_image(self, xy):
-        """(..., 2) cavity-frame points -> (..., 2) pixels."""
-        xy = np.asarray(xy, float)
-        h = xy @ self.H[:, :2].T + self.H[:, 2]
-        return h[..., :2] / h[..., 2:]
-
-    def to_plane(self, uv):
-        """(..., 2) pixels -> (..., 2) cavity-frame points."""
-        Hi = np.linalg.inv(self.H)
-        uv = np.asarray(uv, float)
-        h = uv @ Hi[:, :2].T + Hi[:, 2]
-        return h[..., :2] / h[..., 2:]
-
-
-def footprint_ellipse(wall):
-    """The wall's footprint as (cx, cy, A, B, psi): centre, semi-axes A >= B, angle (rad, CCW)."""
-    import jax.numpy as jnp
-
-    theta = np.linspace(-np.pi, np.pi, 720, endpoint=False)
-    p = np.asarray(wall.point(jnp.asarray(theta)), float)
-    (cx, cy), (w, h), ang = cv2.fitEllipse(p.astype(np.float32))
-    A, B, psi = w / 2, h / 2, math.radians(ang)
-    if B > A:
-        A, B, psi = B, A, psi + math.pi / 2
-    return cx, cy, A, B, psi
-
-
-def plane_map(ellipse, wall):
-    """Affine map from the cavity frame to pixels that sends the footprint onto ``ellipse``.
-
-    The footprint's axes go to the image ellipse's axes (x toward +u, y toward -v, no
-    mirror); for a circle, whose rotation the outline cannot tell, the map is the pure
-    stretch along the image ellipse's axes (cavity x along +u for a top-down view).
-
-    Raises:
-        InputError: the cavity spec does not fit the outline (its axis ratio is off by more
-            than 25%).
-    """
-    cx, cy, A, B, psi = footprint_ellipse(wall)
-    a, b = ellipse.axes
-    # image ellipse in the flipped frame (u, -v): angles counter-clockwise
-    phi = -math.radians(ellipse.angle_deg)
-    Rphi = np.array([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])
-    if abs(A - B) <= 1e-3 * A:
-        M = Rphi @ np.diag([a, b]) @ Rphi.T / A
-    else:
-        ratio_img, ratio_cav = b / a, B / A
-        if abs(ratio_img - ratio_cav) > 0.25 * ratio_cav and ratio_img > 0.95:
-            raise InputError(
-                f"the cavity's axis ratio {ratio_cav:.3f} does not fit the outline's "
-                f"{ratio_img:.3f} in a top-down view")
-        Rpsi = np.array([[math.cos(psi), -math.sin(psi)], [math.sin(psi), math.cos(psi)]])
-        best = None
-        for sgn in (1, -1):  # the 180-degree ambiguity of an ellipse's axis
-            M = Rphi @ np.diag([sgn * a, sgn * b]) @ np.diag([1 / A, 1 / B]) @ Rpsi.T
-            score = np.trace(M)
-            if best is None or score > best[0]:
-                best = (score, M)
-        M = best[1]
-    F = np.diag([1.0, -1.0])  # (u, -v) -> (u, v)
-    L = F @ M
-    t = np.array(ellipse.center) - L @ np.array([cx, cy])
-    H = np.eye(3)
-    H[:2, :2], H[:2, 2] = L, t
-    return PlaneMap(H, "affine")
-
-
-# ---------------------------------------------------------------------------------------
-# Oblique views: the plane's pose from its outline and the camera's intrinsics
-# ---------------------------------------------------------------------------------------
-
-
-def conic_matrix(ellipse):
-    """(3, 3) symmetric matrix C of an image ellipse: (u, v, 1) C (u, v, 1)^T = 0 on it."""
-    t = math.radians(ellipse.angle_deg)
-    c, s = math.cos(t), math.sin(t)
-    u0, v0 = ellipse.center
-    a, b = ellipse.axes
-    # pixel -> coordinates along the ellipse's major and minor axes
-    T = np.array([[c, s, -(u0 * c + v0 * s)], [-s, c, u0 * s - v0 * c], [0.0, 0.0, 1.0]])
-    return T.T @ np.diag([1 / a ** 2, 1 / b ** 2, -1.0]) @ T
-
-
-def circle_poses(ellipse, K, radius):
-    """The two poses of a circle of known radius whose image is ``ellipse`` (closed form).
-
-    The rays through the image ellipse form a cone, ``X^T Kt C K X = 0`` in camera
-    coordinates. In the eigenbasis of that matrix (eigenvalues l1 >= l2 > 0 > l3) the
-    planes that cut the cone in circles have the normals (+-sin w, 0, cos w) with
-    sin^2 w = (l1 - l2) / (l1 - l3): two solutions, the classic two-fold ambiguity of a
-    circle's pose (mirror images about the cone's axis, the same image). The radius gives
-    the distance.
-
-    Arguments:
-        ellipse: the circle's ``ImageEllipse`` in an undistorted image. K: (3, 3)
-            intrinsics. radius: the circle's radius (length unit of the result).
-
-    Returns:
-        list of two (n, t): the unit normal of the plane pointing toward the camera and
-        the circle's centre, both (3,) in camera coordinates (x right, y down, z forward).
-    """
-    Cn = K.T @ conic_matrix(ellipse) @ K
-    lam, Q = np.linalg.eigh(Cn)
-    if np.sum(lam > 0) == 1:  # the sign of a conic's matrix is arbitrary: two positive
-        lam, Q = -lam[::-1], Q[:, ::-1]
-    l3, l2, l1 = lam  # ascending from eigh: l3 < 0 < l2 <= l1
-    e1, e3 = Q[:, 2], Q[:, 0]  # (Q[:, 1], the middle axis, lies in both planes)
-    if e3[2] < 0:  # the cone's axis into the scene
-        e3 = -e3
-    sw, cw = math.sqrt((l1 - l2) / (l1 - l3)), math.sqrt((l2 - l3) / (l1 - l3))
-    out = []
-    for sgn in (1.0, -1.0):
-        # rotated basis: z' the plane's normal (away from the camera), x' in the plane
-        zp = sgn * sw * e1 + cw * e3
-        xp = cw * e1 - sgn * sw * e3
-        # the cone in (x', y, z'): l2 (x'^2 + y^2) + 2 B x' z' + G z'^2 = 0 on z' = d
-        B = sgn * (l1 - l3) * sw * cw
-        G = l1 * sw ** 2 + l3 * cw ** 2
-        d = radius * l2 / math.sqrt(B * B - G * l2)
-        centre = (-B * d / l2) * xp + d * zp
-        out.append((-zp, centre))
-    return out
-
-
-def _circle_image(K, centre, up, radius, n=360):
-    """The ``ImageEllipse`` of a 3D circle (camera coordinates; ``up`` its plane's unit
-    normal), through ``n`` of its points projected by K (a projected circle is a conic, so
-    the direct fit is exact)."""
-    a = np.cross(up, [1.0, 0.0, 0.0])
-    if np.linalg.norm(a) < 1e-6:
-        a = np.cross(up, [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(up, a)
-    th = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    X = centre[None] + radius * (np.cos(th)[:, None] * a + np.sin(th)[:, None] * b)
-    p = X @ np.asarray(K, float).T
-    return ImageEllipse.from_cv(cv2.fitEllipseDirect((p[:, :2] / p[:, 2:]).astype(np.float32)))
-
-
 def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3):
     """The floor's outline in an oblique view with a calibrated camera: the rim band's
     inner edge (the top of the wall's inner surface, a circle of the wall's radius) moved
@@ -864,7 +624,7 @@ def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3):
     _DENSITY[0] = 1.0  # every edge point is scored (no subsample)
     best = (0.0, None)
     for up, centre in circle_poses(top, np.asarray(K, float), R):
-        ells = [_circle_image(K, centre - h * up, up, R) for h in depths]
+        ells = [circle_image(K, centre - h * up, up, R) for h in depths]
         params = [np.array(v, float) for v in zip(*[
             (e.center[0], e.center[1], e.axes[0], e.axes[1], math.radians(e.angle_deg))
             for e in ells])]
@@ -877,58 +637,3 @@ def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3):
     return refine(lum, best[1]), top
 
 
-def _pose_homography(K, up, centre, origin):
-    """H = K [r1 r2 t] of a plane pose: r1 the camera's x axis projected onto the plane
-    (cavity x parallel to the image rows, +u), r2 = up x r1 (cavity y), t the cavity
-    origin (``origin``, (2,) in the cavity frame, offset from the footprint's centre)."""
-    r1 = np.array([1.0, 0.0, 0.0]) - up[0] * up
-    r1 /= np.linalg.norm(r1)
-    r2 = np.cross(up, r1)
-    H = K @ np.column_stack([r1, r2, centre - origin[0] * r1 - origin[1] * r2])
-    return H / H[2, 2]
-
-
-def _vertical_px(K, up, centre, length):
-    """Image direction (2,) of the plane's up normal at ``centre`` (a unit vector)."""
-    p = K @ np.stack([centre, centre + length * up], 1)
-    w = p[:2, 1] / p[2, 1] - p[:2, 0] / p[2, 0]
-    return w / max(np.linalg.norm(w), 1e-300)
-
-
-def plane_homography(ellipse, wall, K, rim=None):
-    """The plane's homography from its outline, a calibrated camera and a circular wall.
-
-    The plane's pose comes from ``circle_poses``; of its two solutions the one is taken
-    whose up normal, seen in the image at the outline's centre, points from the plane's
-    outline toward the rim's (the rim lies higher on the same wall, so its image is
-    displaced that way), or, without a rim or with one displaced by less than 0.2 px,
-    the one whose up normal points up in the image (-v: an upright camera looking down
-    at the cup). The cavity frame has its x axis along the image rows (+u) and y up the
-    picture, as for a top-down view; for a circle the outline cannot tell its rotation.
-
-    Arguments:
-        ellipse: the plane's outline (``ImageEllipse``) in the undistorted image.
-        wall: the cavity (a ``Circle``: its radius sets the scale). K: (3, 3) intrinsics
-            of the undistorted image. rim: the rim's ``ImageEllipse`` or None.
-
-    Returns:
-        ``PlaneMap`` of kind "homography".
-
-    Raises:
-        InputError: the wall is not a circle (an elliptical footprint's pose is not fixed
-            by one outline: a one-parameter family of poses gives the same image).
-    """
-    if type(wall).__name__ != "Circle":
-        raise InputError("an oblique view with --camera needs a circular cavity (one outline "
-                         "does not fix the pose of an elliptical footprint)")
-    R = float(wall.mean_radius())
-    poses = circle_poses(ellipse, np.asarray(K, float), R)
-    ws = [_vertical_px(K, up, c, 0.1 * R) for up, c in poses]
-    d = None if rim is None else np.subtract(rim.center, ellipse.center)
-    if d is not None and np.linalg.norm(d) > 0.2:
-        k = int(np.argmax([w @ d for w in ws]))
-    else:
-        k = int(np.argmin([w[1] for w in ws]))
-    up, c = poses[k]
-    origin = -np.asarray(wall.pose.center, float)
-    return PlaneMap(_pose_homography(np.asarray(K, float), up, c, origin), "homography")

@@ -1,4 +1,4 @@
-"""Reading and writing: spec strings, TOML model files, JSON results.
+"""Spec strings and TOML model files to walls and sources, and walls and sources to JSON.
 
 Spec strings (DESIGN.md):
 
@@ -15,27 +15,15 @@ Every problem with user input raises ``InputError`` with one line that says what
 wrong; the command turns it into exit code 2.
 """
 
-import argparse
-import json
 import math
-import os
-import sys
-import tempfile
 import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from caustic_fit.cavity import Circle, Ellipse, Fourier, Pose
-from caustic_fit.source import Source
-
-
-class InputError(ValueError):
-    """Bad user input: a malformed spec, an impossible wall or source, a bad file (exit 2)."""
-
-
-class RunError(RuntimeError):
-    """The work ran but failed: a fit that did not converge, a photo with no caustic (exit 1)."""
+from caustic_fit.errors import InputError
+from caustic_fit.optics.source import Source
+from caustic_fit.optics.wall import Circle, Ellipse, Fourier, Pose
 
 
 def data_dir(name):
@@ -67,21 +55,6 @@ _REQUIRED = {
     "parallel": {"from_deg"},
     "polar": {"from_deg", "inverse_distance"},
 }
-
-
-def int_at_least(minimum):
-    """An argparse type: an integer >= ``minimum``, with a one-line message otherwise."""
-
-    def parse(text):
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
-        return value
-
-    return parse
 
 
 def parse_spec(text):
@@ -246,27 +219,19 @@ def source_to_dict(source, wall):
     return out
 
 
-def write_atomic(path, write):
-    """Call ``write(file)`` on a temporary file beside ``path``, then rename it there.
+def check_source(source, wall):
+    """Refuse a point source on the wall (within 1e-9 of the mean radius).
 
-    A crash or an error leaves no partial file that looks complete.
+    There the ray family is singular: the model masks the one ray that starts at the
+    source, but a lamp on the wall is not a scene the fit can use. Move it by a hair
+    (e.g. 1e-6 of the radius) to draw a limiting curve such as the cardioid.
+
+    Raises:
+        InputError: the source lies on the wall.
     """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def write_json(obj, path):
-    """Write ``obj`` as JSON to ``path`` ("-" for stdout), atomically, refusing NaN."""
-    text = json.dumps(obj, indent=1, allow_nan=False) + "\n"
-    if str(path) == "-":
-        sys.stdout.write(text)
-        sys.stdout.flush()
+    if bool(source.is_parallel):
         return
-    write_atomic(path, lambda f: f.write(text.encode()))
+    gap = float(wall.signed_distance(source.position))
+    if abs(gap) <= 1e-9 * float(wall.mean_radius()):
+        x, y = (float(v) for v in source.position)
+        raise InputError(f"source ({x:g}, {y:g}) lies on the wall; move it inside or outside")

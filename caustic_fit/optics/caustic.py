@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from caustic_fit.numerics import cross, dot, safe_div, safe_normalize, unit
+from caustic_fit.optics.numerics import cross, dot, safe_div, safe_normalize, unit
 
 METHODS = ("autodiff", "coddington")
 

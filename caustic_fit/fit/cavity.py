@@ -25,16 +25,25 @@ their joint cost (``search_wall``), the sources again with the best wall, the gr
 and the stages from the best walls in turn. A fit that ends with a photo's caustics
 missing its ridges (``min_inliers``) is reported as not converged.
 """
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from caustic_fit.cavity import Ellipse, Fourier, Pose
-from caustic_fit.fit import (FitProblem, SourceParams, _cost, _sigma, _solve, _take,
-                             _verdict, cauchy, data_rows, distances, fit_source, normalized,
-                             residuals)
+from caustic_fit.fit.residuals import (
+    FitProblem,
+    SourceParams,
+    cauchy,
+    data_rows,
+    distances,
+    residuals,
+)
+from caustic_fit.fit.solver import covariance_sigma, lm_solve, take, total_cost, verdict
+from caustic_fit.fit.source import SourceFitOptions, fit_source, normalized
+from caustic_fit.optics.wall import Ellipse, Fourier, Pose
 
 # Frame flags of the joint fit (shift x, shift y, rotation, log scale): the scale is free
 # (the size is the spec's, see the module docstring); the rotation is held, as the wall's
@@ -177,11 +186,11 @@ def search_sources(photos, wall, scale):
     for p in photos:
         points = np.asarray(p.points)[np.asarray(p.weight) > 0]
         sigma = np.asarray(p.frame_sigma) / np.array([R, 1.0, 1.0])
-        r = fit_source(points, wall, p.bounces, samples=int(p.theta1.shape[0]),
-                       robust_scale=scale * R, coverage_weight=float(p.coverage_weight),
-                       frame_sigma=tuple(float(v) for v in sigma),
-                       score_scale=max(scale, 0.05))
-        out.append(r["params"])
+        options = SourceFitOptions(
+            samples=int(p.theta1.shape[0]), robust_scale=scale * R,
+            coverage_weight=float(p.coverage_weight),
+            frame_sigma=tuple(float(v) for v in sigma), score_scale=max(scale, 0.05))
+        out.append(fit_source(points, wall, p.bounces, options).params)
     return out
 
 
@@ -254,19 +263,12 @@ def search_wall(template, sources, problem, amplitudes=WALL_AMPLITUDES, phases=W
     return shapes
 
 
-def fit_cavity(photos, template, sources, rtol=1e-6, atol=1e-8, max_steps=200,
-               stages=STAGES, search="auto", search_scale=SEARCH_SCALE, template_search=True,
-               tries=3, size_sigma=1e-5, frame_free=JOINT_FRAME_FREE, min_inliers=0.5,
-               good_inliers=0.8):
-    """Fit the wall's shape jointly over photos of one wall lit from different places.
+@dataclasses.dataclass(frozen=True)
+class CavityFitOptions:
+    """How ``fit_cavity`` searches and solves.
 
-    Arguments:
-        photos: list of FitProblem, one per photo (``make_problem``; their wall is only
-            the starting guess), each with the noise of its own source fit.
-        template: the starting wall (Ellipse or Fourier), with the wall's size (its mean
-            radius is the spec's). Its centre is held (each photo's frame correction
-            carries it), and a Fourier wall's rotation too (its coefficients carry it).
-        sources: list of SourceParams, the per-photo starts (from ``fit_source``).
+    Attributes:
+        rtol, atol, max_steps: Levenberg-Marquardt settings of every stage.
         stages: (widen, euclid) per stage: the Cauchy scale as a multiple of each photo's
             own (a wide stage smooths the nearest-point landscape while the wall is still
             far off) and whether the point rows are Euclidean distances (see
@@ -294,118 +296,187 @@ def fit_cavity(photos, template, sources, rtol=1e-6, atol=1e-8, max_steps=200,
             rule for "no caustic").
         good_inliers: the fraction that ends the tries (a fit in the right basin has
             0.9 and more on model points with 5% outliers, one in a wrong basin 0.3-0.6).
+    """
+
+    rtol: float = 1e-6
+    atol: float = 1e-8
+    max_steps: int = 200
+    stages: tuple = STAGES
+    search: bool | str = "auto"
+    search_scale: float = SEARCH_SCALE
+    template_search: bool = True
+    tries: int = 3
+    size_sigma: float = 1e-5
+    frame_free: tuple = JOINT_FRAME_FREE
+    min_inliers: float = 0.5
+    good_inliers: float = 0.8
+
+
+@dataclasses.dataclass(frozen=True)
+class CavityFit:
+    """The result of ``fit_cavity``.
+
+    Attributes:
+        wall: the fitted wall. shape, shape_sigma: its parameters and sigmas (the order
+            of ``shape_of``). sources, sources_sigma: per photo, ``SourceParams``.
+        noise, inliers: per photo, the residual scale (length) and the fraction of points
+            on the fitted caustics.
+        converged, message: the verdict ("" when converged).
+        cost, start_cost, steps: of the kept try; tries: the starts the stages ran from.
+    """
+
+    wall: eqx.Module
+    shape: np.ndarray
+    shape_sigma: np.ndarray
+    sources: list
+    sources_sigma: list
+    noise: np.ndarray
+    inliers: np.ndarray
+    converged: bool
+    message: str
+    cost: float
+    start_cost: float
+    steps: int
+    tries: int
+
+
+@dataclasses.dataclass(frozen=True)
+class _Joint:
+    """The photos of a joint fit, stacked, and the problems built from them."""
+
+    photos: list
+    stacked: FitProblem
+    template: eqx.Module
+    size: jax.Array
+
+    def at(self, factor, noise, euclid):
+        """The ``CavityProblem`` at ``factor`` times each photo's Cauchy scale."""
+        photos = eqx.tree_at(lambda p: (p.robust_scale, p.noise), self.stacked,
+                             (self.stacked.robust_scale * factor, noise))
+        return CavityProblem(photos, self.template, self.size, jnp.asarray(float(euclid)))
+
+
+def _stack(sources):
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *sources)
+
+
+def fit_cavity(photos, template, sources, options=CavityFitOptions()):
+    """Fit the wall's shape jointly over photos of one wall lit from different places.
+
+    Arguments:
+        photos: list of FitProblem, one per photo (``make_problem``; their wall is only
+            the starting guess), each with the noise of its own source fit.
+        template: the starting wall (Ellipse or Fourier), with the wall's size (its mean
+            radius is the spec's). Its centre is held (each photo's frame correction
+            carries it), and a Fourier wall's rotation too (its coefficients carry it).
+        sources: list of SourceParams, the per-photo starts (from ``fit_source``).
+        options: ``CavityFitOptions``.
 
     Returns:
-        dict with "wall" (the fitted wall), "shape", "shape_sigma" (same order as
-        ``shape_of``), "sources" (list of SourceParams), "sources_sigma", "noise" (per
-        photo, length units), "inliers" (per photo, the fraction), "converged",
-        "message", "cost", "start_cost", "steps", "tries" (the starts the stages ran
-        from). Not converged is reported, never raised.
+        A ``CavityFit``. Not converged is reported, never raised.
     """
+    o = options
     if not isinstance(template, (Ellipse, Fourier)):
         raise ValueError("fit_cavity fits an Ellipse or a Fourier wall")
-    free = jnp.asarray(frame_free, float)
+    free = jnp.asarray(o.frame_free, float)
     stacked = stack_problems([eqx.tree_at(lambda p: (p.wall, p.frame_free), p, (template, free))
                               for p in photos])
-    stack = lambda s: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *s)  # noqa: E731
-    y0 = CavityParams(shape_of(template), stack(sources))
+    y0 = CavityParams(shape_of(template), _stack(sources))
     radius = template.mean_radius()
-    size = jnp.stack([radius, size_sigma * radius])
-
-    def problem_at(factor, noise, euclid):
-        photos = eqx.tree_at(lambda p: (p.robust_scale, p.noise), stacked,
-                             (stacked.robust_scale * factor, noise))
-        return CavityProblem(photos, template, size, jnp.asarray(float(euclid)))
-
+    joint = _Joint(photos, stacked, template, jnp.stack([radius, o.size_sigma * radius]))
+    search = o.search
     if search == "auto":
         search = isinstance(template, Fourier) and needs_search("fourier",
                                                                 template.c.shape[0] + 1)
     # Every photo's noise (the prior rows' weight, the coverage rows' dead zone) measured
     # at the start, at the fit's own scale: the given problems carry their source fit's,
     # which depends on the scale that fit ran at.
-    noise = photo_stats(y0, problem_at(stages[-1][0], stacked.noise, True))[0]
+    noise = photo_stats(y0, joint.at(o.stages[-1][0], stacked.noise, True))[0]
     noise = jnp.maximum(noise, 1e-9 * radius)
-    starts = [y0]
-    first = problem_at(stages[0][0], noise, True)
+    first = joint.at(o.stages[0][0], noise, True)
+    starts = _search_starts(y0, joint, first, o) if search else [y0]
+    best, steps, tried = _run_tries(starts, joint, first, noise, radius, search, o)
+    return _result(best, stacked, template, len(photos), steps, tried, o)
 
-    def better_sources(y):
-        """``y`` with each photo's source searched again with y's wall where that costs
-        less at the first stage's scale."""
-        found = search_sources(photos, wall_of(y.shape, template), search_scale)
-        other = CavityParams(y.shape, stack(found))
-        better = np.asarray(photo_costs(other, first)) < np.asarray(photo_costs(y, first))
-        return CavityParams(y.shape, jax.tree_util.tree_map(
-            lambda a, b: jnp.where(better.reshape((-1,) + (1,) * (a.ndim - 1)), b, a),
-            y.sources, other.sources))
 
-    if search:
-        if template_search:
-            y0 = better_sources(y0)
-        if isinstance(template, Fourier):
-            # Sources and wall searched in turn: the sources with the template, the wall
-            # with those, the sources again with the best wall (a source in a wrong basin
-            # with the template can find the right one with a wall that is nearer), and
-            # the wall again with them.
-            shapes = search_wall(template, y0.sources, first)
-            y0 = better_sources(CavityParams(jnp.asarray(shapes[0]), y0.sources))
-            shapes = search_wall(template, y0.sources, first)
-            starts = [CavityParams(jnp.asarray(sh), y0.sources) for sh in shapes[:tries]]
-        else:
-            starts = [y0]
+def _better_sources(y, joint, first, o):
+    """``y`` with each photo's source searched again with y's wall where that costs less
+    at the first stage's scale."""
+    found = search_sources(joint.photos, wall_of(y.shape, joint.template), o.search_scale)
+    other = CavityParams(y.shape, _stack(found))
+    better = np.asarray(photo_costs(other, first)) < np.asarray(photo_costs(y, first))
+    return CavityParams(y.shape, jax.tree_util.tree_map(
+        lambda a, b: jnp.where(better.reshape((-1,) + (1,) * (a.ndim - 1)), b, a),
+        y.sources, other.sources))
 
+
+def _search_starts(y0, joint, first, o):
+    """The starts of the stages after the search (see ``CavityFitOptions.search``)."""
+    if o.template_search:
+        y0 = _better_sources(y0, joint, first, o)
+    if not isinstance(joint.template, Fourier):
+        return [y0]
+    # Sources and wall searched in turn: the sources with the template, the wall with
+    # those, the sources again with the best wall (a source in a wrong basin with the
+    # template can find the right one with a wall that is nearer), and the wall again.
+    shapes = search_wall(joint.template, y0.sources, first)
+    y0 = _better_sources(CavityParams(jnp.asarray(shapes[0]), y0.sources), joint, first, o)
+    shapes = search_wall(joint.template, y0.sources, first)
+    return [CavityParams(jnp.asarray(sh), y0.sources) for sh in shapes[:o.tries]]
+
+
+def _run_tries(starts, joint, first, noise, radius, search, o):
+    """The stages from each start in turn until one ends with ``good_inliers`` of every
+    photo's points on its caustics; returns (the best try, steps, tries)."""
     # The tries are compared by their cost in one problem (the fit's own scale, the first
     # noise): each try's last stage has its own noise weights.
-    judge = problem_at(stages[-1][0], noise, stages[-1][1])
+    judge = joint.at(o.stages[-1][0], noise, o.stages[-1][1])
     best, steps, tried = None, 0, 0
 
     def run(start):
         nonlocal best, steps, tried
-        out = _run_stages(start, problem_at, noise, stages, rtol, atol, max_steps, radius)
-        out["start_cost"] = float(_cost(start, out["problem"], cavity_residuals))
-        out["judged"] = float(_cost(out["params"], judge, cavity_residuals))
+        out = _run_stages(start, joint.at, noise, o.stages, o.rtol, o.atol, o.max_steps,
+                          radius)
+        out["start_cost"] = float(total_cost(start, out["problem"], cavity_residuals))
+        out["judged"] = float(total_cost(out["params"], judge, cavity_residuals))
         steps, tried = steps + out["steps"], tried + 1
         if best is None or out["judged"] < best["judged"]:
             best = out
-        return out["inliers"].min() >= good_inliers, out["params"]
+        return out["inliers"].min() >= o.good_inliers, out["params"]
 
     for start in starts:
         ok, end = run(start)
         if not ok and search:
             # A photo whose source stayed in a wrong basin while the others brought the
             # wall near: its source searched again with the fitted wall.
-            ok, _ = run(better_sources(end))
+            ok, _ = run(_better_sources(end, joint, first, o))
         if ok:
             break
+    return best, steps, tried
+
+
+def _result(best, stacked, template, n, steps, tried, o):
+    """The ``CavityFit`` of the best try, with its verdict."""
     params, problem, final, start_cost = (best[k] for k in ("params", "problem", "cost",
                                                             "start_cost"))
-    sigma, _ = _sigma(params, problem, cavity_data_rows, jnp.sum(stacked.weight))
+    sigma, _ = covariance_sigma(params, problem, cavity_data_rows, jnp.sum(stacked.weight))
     wall = wall_of(params.shape, template)
-    converged, message = _verdict(best["result"], final, start_cost, (params, sigma))
+    converged, message = verdict(best["result"], final, start_cost, (params, sigma))
     if converged and not float(wall.min_curvature_radius()[1]) > 0:
         converged, message = False, "the fitted wall is not convex"
     inliers = best["inliers"]
-    if converged and inliers.min() < min_inliers:
+    if converged and inliers.min() < o.min_inliers:
         # A joint fit stuck in a wrong basin ends "successfully" with caustics that miss
         # most of a photo's ridges (on model points: 0.6-0.7 of R / 100 off, 20x the noise).
         i = int(np.argmin(inliers))
         converged, message = False, (f"the fitted caustics miss photo {i + 1}'s ridges: only "
                                      f"{100 * inliers[i]:.0f}% of its points lie on them")
-    n = len(photos)
-    return {
-        "wall": wall,
-        "shape": np.asarray(params.shape),
-        "shape_sigma": np.asarray(sigma.shape),
-        "sources": [normalized(_take(params.sources, i)) for i in range(n)],
-        "sources_sigma": [_take(sigma.sources, i) for i in range(n)],
-        "noise": best["noise"],
-        "inliers": inliers,
-        "converged": converged,
-        "message": message,
-        "cost": final,
-        "start_cost": start_cost,
-        "steps": steps,
-        "tries": tried,
-    }
+    return CavityFit(
+        wall=wall, shape=np.asarray(params.shape), shape_sigma=np.asarray(sigma.shape),
+        sources=[normalized(take(params.sources, i)) for i in range(n)],
+        sources_sigma=[take(sigma.sources, i) for i in range(n)], noise=best["noise"],
+        inliers=inliers, converged=converged, message=message, cost=final,
+        start_cost=start_cost, steps=steps, tries=tried)
 
 
 def _run_stages(params, problem_at, noise, stages, rtol, atol, max_steps, radius):
@@ -415,7 +486,7 @@ def _run_stages(params, problem_at, noise, stages, rtol, atol, max_steps, radius
     steps, failed = 0, optx.RESULTS.successful
     for factor, euclid in stages:
         problem = problem_at(factor, noise, euclid)
-        params, result, final, n = _solve(params, problem, cavity_residuals, jnp.asarray(rtol),
+        params, result, final, n = lm_solve(params, problem, cavity_residuals, jnp.asarray(rtol),
                                           jnp.asarray(atol), max_steps)
         steps += int(n)
         if result != optx.RESULTS.successful:
@@ -424,44 +495,3 @@ def _run_stages(params, problem_at, noise, stages, rtol, atol, max_steps, radius
         noise = jnp.maximum(noise, 1e-9 * radius)
     return {"params": params, "problem": problem, "result": failed, "cost": float(final),
             "steps": steps, "noise": np.asarray(noise), "inliers": np.asarray(inliers)}
-
-
-def estimate_photo(lum, wall, settings, family, order, bounces=None, outline=None,
-                   photo="photo"):
-    """``pipeline.estimate_cavity_photo`` (the same arguments and the ``PhotoFit``), with
-    the source fitted at the Cauchy scale ``SEARCH_SCALE`` (ranked at it too) where
-    ``fit_cavity`` searches (``needs_search``): with the outline's wall the caustics are
-    deformed everywhere, and at the fit's own scale the source lands in a wrong basin
-    and few points lie on its caustics (fourier-1 was dropped as "no caustic ridges found",
-    394 of 2000 points, under the 20% of fit-cavity's rule). Such a photo's problem gets
-    the fit's own scale back for the joint fit; the rule that its points lie on the fitted
-    caustics is then the joint fit's (``min_inliers``)."""
-    import copy
-
-    from caustic_fit import pipeline
-
-    if not needs_search(family, order):
-        return pipeline.estimate_cavity_photo(lum, wall, settings, family, order, bounces,
-                                              outline, photo)
-    wide = copy.deepcopy(settings)
-    wide["robust"]["scale"] = SEARCH_SCALE
-    wide["starts"]["score_scale"] = max(SEARCH_SCALE, settings["starts"]["score_scale"])
-    pf = pipeline.estimate_cavity_photo(lum, wall, wide, family, order, bounces, outline, photo)
-    own = settings["robust"]["scale"] * float(pf.wall.mean_radius())
-    pf.fit["problem"] = eqx.tree_at(lambda p: p.robust_scale, pf.fit["problem"],
-                                    jnp.asarray(own))
-    return pf
-
-
-def fit_photos(fits, settings):
-    """The joint wall fit of fit-cavity over ``PhotoFit``-like objects (``.fit["problem"]``,
-    ``.fit["params"]`` of a converged source fit, ``.wall`` the outline's wall) from
-    ``estimate_photo``, from the first photo's outline wall, whose mean radius is the
-    spec's (``pipeline.outline_wall`` in the similarity map); ``settings`` is
-    ``pipeline.load_settings("fit-cavity")``."""
-    so = settings["solver"]
-    return fit_cavity([f.fit["problem"] for f in fits], fits[0].wall,
-                      [f.fit["params"] for f in fits], rtol=so["rtol"], atol=so["atol"],
-                      max_steps=so["max_steps"], template_search=False)
-
-

@@ -110,10 +110,10 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
-from caustic_fit import caustic as model
-from caustic_fit.numerics import safe_normalize
+from caustic_fit.optics import caustic as model
+from caustic_fit.optics.numerics import safe_normalize
 from caustic_fit.persistent import persistent
-from caustic_fit.ridges import caustic_profile
+from caustic_fit.photo.ridges import caustic_profile
 
 _CHUNK = model.CHUNK  # the model runs a batch of at most this many rays unsharded
 LIT_MARGIN = 1.0  # the lit range's margin, in units of the window's reach mu

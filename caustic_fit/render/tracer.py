@@ -50,10 +50,8 @@ function of (scene, rays, seed). Memory is bounded by the chunk size, whatever t
 number of rays.
 """
 
-import argparse
 import dataclasses
 import math
-import sys
 import threading
 import time
 import tomllib
@@ -66,8 +64,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from caustic_fit import io
-from caustic_fit.cavity import Circle, Ellipse, Fourier
+from caustic_fit import errors, files, specs
+from caustic_fit.optics.wall import Circle, Ellipse, Fourier
 
 F32 = jnp.float32
 CHUNK = 1 << 18  # rays per kernel call: fits the caches, bounds the memory (~40 MB)
@@ -184,19 +182,19 @@ def _value(kind, value, where):
 
     if kind == "num":
         if not number(value):
-            raise io.InputError(f"{where} must be a finite number, got {value!r}")
+            raise errors.InputError(f"{where} must be a finite number, got {value!r}")
         return float(value)
     if kind == "int":
         if isinstance(value, bool) or not isinstance(value, int):
-            raise io.InputError(f"{where} must be an integer, got {value!r}")
+            raise errors.InputError(f"{where} must be an integer, got {value!r}")
         return int(value)
     if kind == "str":
         if not isinstance(value, str):
-            raise io.InputError(f"{where} must be a string, got {value!r}")
+            raise errors.InputError(f"{where} must be a string, got {value!r}")
         return value
     size = 2 if kind == "vec2" else 3
     if not isinstance(value, list) or len(value) != size or not all(map(number, value)):
-        raise io.InputError(f"{where} must be a list of {size} finite numbers, got {value!r}")
+        raise errors.InputError(f"{where} must be a list of {size} finite numbers, got {value!r}")
     return [float(v) for v in value]
 
 
@@ -205,19 +203,19 @@ def _table(data, name, schema, required=True):
     table = data.get(name)
     if table is None:
         if required and any(d is _REQ for _, d in schema.values()):
-            raise io.InputError(f"scene: missing table [{name}]")
+            raise errors.InputError(f"scene: missing table [{name}]")
         table = {}
     if not isinstance(table, dict):
-        raise io.InputError(f"scene: [{name}] must be a table")
+        raise errors.InputError(f"scene: [{name}] must be a table")
     unknown = sorted(set(table) - set(schema))
     if unknown:
-        raise io.InputError(f"scene: unknown key {name}.{unknown[0]}")
+        raise errors.InputError(f"scene: unknown key {name}.{unknown[0]}")
     out = {}
     for key, (kind, default) in schema.items():
         if key in table:
             out[key] = _value(kind, table[key], f"{name}.{key}")
         elif default is _REQ:
-            raise io.InputError(f"scene: missing key {name}.{key}")
+            raise errors.InputError(f"scene: missing key {name}.{key}")
         elif default is not None:
             out[key] = default
     return out
@@ -225,7 +223,7 @@ def _table(data, name, schema, required=True):
 
 def _check(ok, message):
     if not ok:
-        raise io.InputError(message)
+        raise errors.InputError(message)
 
 
 def load_scene(path):
@@ -239,9 +237,9 @@ def load_scene(path):
     try:
         data = tomllib.loads(path.read_text())
     except (OSError, UnicodeDecodeError) as err:
-        raise io.InputError(f"cannot read scene {path}: {err}")
+        raise errors.InputError(f"cannot read scene {path}: {err}")
     except tomllib.TOMLDecodeError as err:
-        raise io.InputError(f"scene {path} is not valid TOML: {err}")
+        raise errors.InputError(f"scene {path} is not valid TOML: {err}")
     return parse_scene(data)
 
 
@@ -253,13 +251,13 @@ def parse_scene(data):
     """
     unknown = sorted(set(data) - set(_TABLES))
     if unknown:
-        raise io.InputError(f"scene: unknown table [{unknown[0]}]")
+        raise errors.InputError(f"scene: unknown table [{unknown[0]}]")
     for name in ("cavity", "source", "camera"):
         if not isinstance(data.get(name), dict):
-            raise io.InputError(f"scene: missing table [{name}]")
+            raise errors.InputError(f"scene: missing table [{name}]")
     tables = {name: _table(data, name, schema) for name, schema in _SCHEMA.items()}
 
-    wall = io.wall_from_spec(dict(data["cavity"]))
+    wall = specs.wall_from_spec(dict(data["cavity"]))
     h_min = float(np.min(np.asarray(wall.local_support(jnp.linspace(-np.pi, np.pi, 720)))))
     _check(h_min > 0, "cavity: the wall's own centre must lie inside it (min h must be > 0)")
 
@@ -270,7 +268,7 @@ def parse_scene(data):
     extra = _SOURCE_EXTRA[kind]
     _check(extra in spec, f"scene: missing key source.{extra}")
     extra_value = _value("num", spec.pop(extra), f"source.{extra}")
-    source = io.source_from_spec(spec, wall)
+    source = specs.source_from_spec(spec, wall)
     D = tables["scene"]["wall_height"]
     _check(D > 0, f"scene.wall_height must be > 0, got {D:g}")
     height = elevation = None
@@ -306,8 +304,8 @@ def parse_scene(data):
     _check(render["seed"] >= 0, f"render.seed must be >= 0, got {render['seed']}")
 
     camera, tables["camera"] = _camera_from_table(data["camera"], wall, D)
-    tables["cavity"] = io.wall_to_dict(wall)
-    tables["source"] = dict(io.source_to_dict(source, wall), **{extra: extra_value})
+    tables["cavity"] = specs.wall_to_dict(wall)
+    tables["source"] = dict(specs.source_to_dict(source, wall), **{extra: extra_value})
     if "meta" in data:
         tables["meta"] = data["meta"]
     return Scene(wall, source, height, elevation, D, optics["reflectivity"], optics["bounces"],
@@ -1415,49 +1413,14 @@ def write_image(path, image, scene):
         ok, buf = cv2.imencode(".png", image)
     elif suffix in (".jpg", ".jpeg"):
         if image.dtype != np.uint8:
-            raise io.InputError("a JPEG is 8-bit: set sensor.bit_depth = 8 or write a .png")
+            raise errors.InputError("a JPEG is 8-bit: set sensor.bit_depth = 8 or write a .png")
         ok, buf = cv2.imencode(".jpg", image,
                                [cv2.IMWRITE_JPEG_QUALITY, scene.sensor["jpeg_quality"] or 95])
     else:
-        raise io.InputError(f"output {path}: expected a .png, .jpg or .jpeg file name")
+        raise errors.InputError(f"output {path}: expected a .png, .jpg or .jpeg file name")
     if not ok:
-        raise io.RunError(f"could not encode {path}")
-    io.write_atomic(path, lambda f: f.write(buf.tobytes()))
-
-
-# ---------------------------------------------------------------------------------------
-# Command line
-# ---------------------------------------------------------------------------------------
-
-
-def add_command(sub):
-    """Add ``caustic-fit render SCENE.toml -o PHOTO.png [--rays N] [--seed S]``."""
-    p = sub.add_parser(
-        "render",
-        help="render a synthetic caustic photo with ground truth",
-        description="Monte Carlo render of a scene TOML (model/scenes/README.md); writes the "
-        "photo and, beside it, a JSON sidecar with every parameter and the true caustics.",
-    )
-    p.add_argument("scene", metavar="SCENE.toml", help="scene file, or a name in model/scenes/")
-    p.add_argument("-o", "--output", required=True, metavar="PHOTO.png",
-                   help="the photo (.png, .jpg); the sidecar goes to PHOTO.json")
-    p.add_argument("--rays", type=_count, metavar="N", help="rays to trace (default: the scene's)")
-    p.add_argument("--seed", type=_seed, metavar="S", help="random seed (default: the scene's)")
-    p.add_argument("--no-progress", action="store_true", help="never draw a progress bar")
-    p.set_defaults(func=run_command)
-
-
-def _count(text):
-    try:
-        value = int(float(text))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of rays, got {text!r}")
-    if value < 1 or float(text) != value:
-        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text!r}")
-    return value
-
-
-_seed = io.int_at_least(0)
+        raise errors.RunError(f"could not encode {path}")
+    files.write_atomic(path, lambda f: f.write(buf.tobytes()))
 
 
 def scene_path(text):
@@ -1466,33 +1429,7 @@ def scene_path(text):
     if path.is_file():
         return path
     name = text if text.endswith(".toml") else text + ".toml"
-    packaged = io.data_dir("model") / "scenes" / name
+    packaged = specs.data_dir("model") / "scenes" / name
     if packaged.is_file():
         return packaged
-    raise io.InputError(f"no such scene file or scene name: {text!r}")
-
-
-def run_command(args):
-    """Run ``caustic-fit render``; returns the exit code."""
-    scene = load_scene(scene_path(args.scene))
-    out = Path(args.output)
-    if out.suffix.lower() not in (".png", ".jpg", ".jpeg"):
-        raise io.InputError(f"output {out}: expected a .png, .jpg or .jpeg file name")
-    if not out.parent.is_dir():
-        raise io.InputError(f"output folder {out.parent} does not exist")
-    rays = scene.rays if args.rays is None else args.rays
-    show = not args.no_progress and sys.stderr.isatty() and rays >= 20 * CHUNK
-    result = render(scene, rays=args.rays, seed=args.seed, progress=show)
-    write_image(out, result.image, scene)
-    # The sidecar holds the model's caustics, for evaluation only: it lives in truth.py,
-    # which may use the envelope code; nothing above this line does.
-    from caustic_fit import truth
-
-    sidecar = truth.sidecar(scene.replace(rays=result.rays, seed=result.seed), result,
-                            image=out.name)
-    io.write_json(sidecar, out.with_suffix(".json"))
-    h, w = result.image.shape
-    print(f"{out}: {w} x {h} px, {result.rays:.3g} rays in {result.seconds:.2f} s "
-          f"({result.rays / max(result.seconds, 1e-9) / 1e6:.2f} Mrays/s); "
-          f"truth in {out.with_suffix('.json')}")
-    return 0
+    raise errors.InputError(f"no such scene file or scene name: {text!r}")

@@ -1,0 +1,215 @@
+"""``estimate-source``, ``fit-cavity``, ``roundtrip`` and ``demo``: photos to numbers."""
+
+import argparse
+import sys
+from pathlib import Path
+
+from caustic_fit.cli.args import int_at_least, ray_count
+from caustic_fit.cli.batch import each_photo, progress_bar
+from caustic_fit.cli.photo import outline_arg
+from caustic_fit.errors import InputError, RunError
+from caustic_fit.files import write_json
+from caustic_fit.overlay import draw_fit
+from caustic_fit.photo.calibration import load_camera
+from caustic_fit.photo.image import read_photo
+from caustic_fit.pipeline import roundtrip
+from caustic_fit.pipeline.cavity import cavity_doc, estimate_cavity_photo, fit_photos
+from caustic_fit.pipeline.estimate import estimate_photo
+from caustic_fit.pipeline.settings import load_settings
+from caustic_fit.specs import parse_spec, wall_from_spec, wall_to_dict
+
+__all__ = ["add_commands", "family_arg"]
+
+
+def _photo_args(p, pipeline):
+    p.add_argument("photos", nargs="+", metavar="PHOTO")
+    p.add_argument("--cavity", required=True, metavar="SPEC", help="e.g. circle:radius=40")
+    p.add_argument("--camera", metavar="CAMERA", help="camera.toml (or OpenCV YAML): undistort")
+    p.add_argument("--outline", metavar="CX,CY,A,B,ANGLE",
+                   help="the plane's outline by hand: centre, semi-axes (px), angle (deg)")
+    p.add_argument("--bounces", type=int_at_least(1), metavar="N",
+                   help="bounces in the model (default: the pipeline's model.bounces)")
+    p.add_argument("--gamma", default="srgb", metavar="G",
+                   help="transfer curve of the files: srgb (default), linear, or an exponent")
+    p.add_argument("--pipeline", metavar="TOML",
+                   help=f"settings overriding pipelines/{pipeline}.toml")
+    p.add_argument("--json", metavar="PATH", help="write the result as JSON ('-': stdout)")
+    p.add_argument("--overlay", metavar="PNG",
+                   help="draw the fit on the photo (with several photos: PNG gets the "
+                   "photo's name before its suffix)")
+
+
+def add_commands(sub):
+    """Add estimate-source, fit-cavity, roundtrip and demo."""
+    p = sub.add_parser(
+        "estimate-source", help="estimate the light source from photos of a cup's caustic",
+        description="Extract the caustic ridges of each photo and fit the model's source "
+        "(from_deg, inverse_distance) with a sigma, and the reflectivity where two bounce "
+        "orders are visible.")
+    _photo_args(p, "estimate-source")
+    p.set_defaults(func=run_estimate_source)
+
+    p = sub.add_parser(
+        "fit-cavity", help="fit the wall's shape jointly over photos lit from different places",
+        description="Estimate each photo's source, then fit the wall's shape (ellipse axes "
+        "or Fourier coefficients) jointly over the photos.")
+    _photo_args(p, "fit-cavity")
+    p.add_argument("--family", required=True, type=family_arg, metavar="FAMILY",
+                   help="ellipse, or fourier:order=K (K >= 2)")
+    p.set_defaults(func=run_fit_cavity)
+
+    p = sub.add_parser(
+        "roundtrip", help="render scenes with known parameters, estimate, compare",
+        description="Render each scene, run estimate-source on the render and print true "
+        "against estimated values, with the errors in units of the reported sigma.")
+    p.add_argument("scenes", nargs="+", metavar="SCENE", help="scene TOML files or names")
+    p.add_argument("--repeats", type=int_at_least(1), default=1, metavar="N",
+                   help="renders per scene with different noise seeds (default 1)")
+    p.add_argument("--rays", type=ray_count, metavar="N", help="rays per render (default: the scene's)")
+    p.add_argument("--pipeline", metavar="TOML", help="settings overriding pipelines/roundtrip.toml")
+    p.add_argument("--json", metavar="PATH", help="write the table as JSON ('-': stdout)")
+    p.set_defaults(func=run_roundtrip)
+
+    p = sub.add_parser(
+        "demo", help="render a scene, estimate its source and draw the fit",
+        description="Render the default scene (model/scenes/demo.toml), estimate its "
+        "source, print true against estimated and write the overlay.")
+    p.add_argument("--out", default=".", metavar="DIR",
+                   help="folder for demo.png and demo-overlay.png (default: here)")
+    p.set_defaults(func=run_demo)
+
+
+def _overlay_path(template, photo, many):
+    if not many:
+        return template
+    t = Path(template)
+    return t.with_name(f"{t.stem}-{Path(photo).stem}{t.suffix}")
+
+
+def _read(photo, args, camera):
+    lum = read_photo(photo, gamma=args.gamma, camera=camera)
+    if float(lum.max()) - float(lum.min()) <= 0:
+        raise RunError("the photo is uniform: no cup, no caustic")
+    return lum
+
+
+def _common(args):
+    wall = wall_from_spec(args.cavity)
+    outline = outline_arg(args.outline) if args.outline else None
+    camera = load_camera(args.camera) if args.camera else None
+    return wall, outline, camera
+
+
+def _write(args, doc):
+    if args.json:
+        write_json(doc, args.json)
+
+
+def _summary_line(doc):
+    s, f = doc["source"], doc["fit"]
+    where = (f"({s['x']:.3f} +- {s['sigma']['x']:.3f}, {s['y']:.3f} +- {s['sigma']['y']:.3f})"
+             if s["kind"] == "point" else "parallel light")
+    refl = doc["reflectivity"]
+    r = (f"r = {refl['value']:.3f} +- {refl['sigma']:.3f}" if refl and refl["value"] is not None
+         else f"r: {refl['reason']}" if refl else "r: not measured")
+    return (f"{doc['photo']}: source {where}, from {s['from_deg']:.3f} +- "
+            f"{s['sigma']['from_deg']:.3f} deg, inverse_distance {s['inverse_distance']:.4f} +- "
+            f"{s['sigma']['inverse_distance']:.4f}; {r}; rms "
+            f"{'-' if f['rms_px'] is None else format(f['rms_px'], '.3f')} px "
+            f"over {f['inliers']}/{f['points']} points, {f['message']}")
+
+
+def run_estimate_source(args):
+    """``caustic-fit estimate-source``; returns the exit code."""
+    settings = load_settings("estimate-source", args.pipeline)
+    wall, outline, camera = _common(args)
+    many = len(args.photos) > 1
+
+    def work(photo):
+        pf = estimate_photo(_read(photo, args, camera), wall, settings, args.bounces, outline,
+                            photo, camera=camera)
+        if args.overlay:
+            draw_fit(_overlay_path(args.overlay, photo, many), pf)
+        return pf.doc
+
+    docs, code = each_photo(args.photos, work, "estimate-source")
+    _write(args, {"photos": docs} if many else docs[0])
+    if args.json != "-":
+        for doc in docs:
+            if "error" not in doc:  # a failed photo has had its line on stderr
+                print(_summary_line(doc))
+    return code
+
+
+def family_arg(text):
+    """An argparse type: ("ellipse", None) or ("fourier", K) from a --family spec."""
+    spec = parse_spec(text) if ":" in text else {"kind": text.strip().lower()}
+    kind = spec.pop("kind")
+    if kind == "ellipse" and not spec:
+        return "ellipse", None
+    if kind == "fourier" and set(spec) == {"order"}:
+        order = spec["order"]
+        if order != int(order) or not 2 <= order <= 32:
+            raise argparse.ArgumentTypeError(f"order must be an integer in 2..32, got {order:g}")
+        return "fourier", int(order)
+    raise argparse.ArgumentTypeError(f"expected 'ellipse' or 'fourier:order=K', got {text!r}")
+
+
+def run_fit_cavity(args):
+    """``caustic-fit fit-cavity``; returns the exit code."""
+    settings = load_settings("fit-cavity", args.pipeline)
+    wall, outline, camera = _common(args)
+    family, order = args.family
+    fits = {}
+
+    def work(photo):
+        pf = estimate_cavity_photo(_read(photo, args, camera), wall, settings, family,
+                                       order, args.bounces, outline, photo)
+        fits[photo] = pf
+        return pf.doc
+
+    docs, code = each_photo(args.photos, work, "fit-cavity")
+    good = [fits[p] for p in args.photos if p in fits and fits[p].doc["fit"]["converged"]]
+    if not good:
+        if code == 2:  # every photo was bad input, each already reported on its own line
+            return code
+        raise RunError("no photo gave a converged source fit: nothing to fit the wall to")
+    res = fit_photos(good, settings)
+    doc = cavity_doc(res, good, docs)
+    _write(args, doc)
+    if args.json != "-":
+        print(f"wall: {wall_to_dict(res.wall)}; {doc['fit']['message']} "
+              f"({len(good)} photos)")
+    if not res.converged:
+        print(f"caustic-fit: failed: the wall fit did not converge: {res.message}",
+              file=sys.stderr)
+        code = max(code, 1)
+    return code
+
+
+def run_roundtrip(args):
+    """``caustic-fit roundtrip``; returns the exit code."""
+    settings = load_settings("roundtrip", args.pipeline)
+    total = len(args.scenes) * args.repeats
+    with progress_bar(total, "roundtrip") as bar:
+        task = bar.add_task("", total=total)
+        rows = roundtrip.run(args.scenes, settings, repeats=args.repeats, rays=args.rays,
+                             done=lambda label: bar.update(task, advance=1, description=label))
+    _write(args, {"rows": rows})
+    if args.json != "-":
+        print(roundtrip.table(rows))
+    return 0 if all(r.get("converged") for r in rows) else 1
+
+
+def run_demo(args):
+    """``caustic-fit demo``; returns the exit code."""
+    out = Path(args.out)
+    if not out.is_dir():
+        raise InputError(f"--out {out}: no such folder")
+    settings = load_settings("roundtrip")
+    row, pf = roundtrip.one(roundtrip.scene_file("demo"), settings, photo=out / "demo.png",
+                            keep=True)
+    draw_fit(out / "demo-overlay.png", pf)
+    print(roundtrip.table([row]))
+    print(f"wrote {out / 'demo.png'} and {out / 'demo-overlay.png'}")
+    return 0 if row.get("converged") else 1

@@ -1,0 +1,77 @@
+"""JAX's configuration for caustic-fit: float64, one CPU device per core, a compile cache.
+
+Importing the package changes nothing in JAX. ``configure()`` is called by the command
+line and by the tests; a program that uses the Python API calls it once, before it makes
+any array. The fits refuse to run in float32 (``require_x64``): their tolerances and the
+model's 1e-9 R agreement are float64 figures.
+"""
+
+import os
+from pathlib import Path
+
+import jax
+
+from caustic_fit.errors import InputError
+
+__all__ = ["MAX_CPU_DEVICES", "cache_dir", "configure", "require_x64"]
+
+MAX_CPU_DEVICES = 8
+
+
+def cache_dir():
+    """The compilation cache folder: ``$CAUSTIC_FIT_CACHE``, else
+    ``$XDG_CACHE_HOME/caustic-fit/jax``, else ``~/.cache/caustic-fit/jax``."""
+    if os.environ.get("CAUSTIC_FIT_CACHE"):
+        return Path(os.environ["CAUSTIC_FIT_CACHE"])
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "caustic-fit" / "jax"
+
+
+def _cpu_devices():
+    """``$CAUSTIC_FIT_CPU_DEVICES`` (1..8), else one per core (at most 8).
+
+    Raises:
+        InputError: the variable is set but is not a whole number in 1..8.
+    """
+    text = os.environ.get("CAUSTIC_FIT_CPU_DEVICES", "").strip()
+    if not text:
+        return min(os.cpu_count() or 1, MAX_CPU_DEVICES)
+    if not text.isdigit() or not 1 <= int(text) <= MAX_CPU_DEVICES:
+        raise InputError(f"CAUSTIC_FIT_CPU_DEVICES must be a whole number in "
+                         f"1..{MAX_CPU_DEVICES}, got {text!r}")
+    return int(text)
+
+
+def configure():
+    """Switch JAX to float64, one XLA CPU device per core and the persistent compile cache.
+
+    Safe to call more than once. The device count can be set only before JAX has started
+    its backends; if it already has, everything still works on one device (the caustic
+    model shards large ray batches over the devices, nothing else needs them).
+
+    Raises:
+        InputError: a bad ``$CAUSTIC_FIT_CPU_DEVICES``.
+    """
+    devices = _cpu_devices()
+    jax.config.update("jax_enable_x64", True)
+    if jax.config.jax_num_cpu_devices == -1:
+        try:
+            jax.config.update("jax_num_cpu_devices", devices)
+        except RuntimeError:
+            pass
+    if jax.config.jax_compilation_cache_dir is None:
+        jax.config.update("jax_compilation_cache_dir", str(cache_dir()))
+        # Without these two, JAX caches only programs that took over a second to compile.
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def require_x64(what):
+    """Raise unless JAX runs in float64.
+
+    Raises:
+        RuntimeError: x64 is off (call ``caustic_fit.configure()`` first).
+    """
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError(f"{what} needs float64: call caustic_fit.configure() before "
+                           "making any JAX array")

@@ -1,0 +1,11 @@
+"""The library's two errors; the command line turns them into exit codes 2 and 1."""
+
+__all__ = ["InputError", "RunError"]
+
+
+class InputError(ValueError):
+    """Bad input: a malformed spec, an impossible wall or source, a bad file."""
+
+
+class RunError(RuntimeError):
+    """The work ran but failed: a fit that did not converge, a photo with no caustic."""

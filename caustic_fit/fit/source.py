@@ -1,0 +1,298 @@
+"""The source fit: from ridge points to the light's azimuth and inverse distance.
+
+The data are ridge points in the cavity frame (the caustic bias is corrected in the
+extraction, so the model is the envelope itself); the residuals are in
+``caustic_fit.fit.residuals``. The start grid over (from_angle, inverse_distance) is
+scored in one vmapped batch on a few hundred of the points, then again on local grids
+about the best; Levenberg-Marquardt then runs from the best distinct starts, one compiled
+solve (``_source_core``, its trace kept across processes by ``caustic_fit.persistent``)
+reused for every start and for the second pass that reweights the priors. Uncertainty:
+s^2 (J^T J)^-1 from the Jacobian of the point and prior rows at the optimum, s^2 the
+robust residual variance, inflated by the residuals' correlation along the ridges
+(``correlation_factor``).
+"""
+
+__all__ = ["SourceFit", "SourceFitOptions", "correlation_factor", "fit_source", "normalized",
+           "start_grid"]
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from caustic_fit.config import require_x64
+from caustic_fit.fit.residuals import (
+    FitProblem,
+    SourceParams,
+    data_rows,
+    distances,
+    make_problem,
+    noise_scale,
+    residuals,
+)
+from caustic_fit.fit.solver import covariance_sigma, lm_solve, take, verdict
+from caustic_fit.persistent import persistent
+
+
+@persistent
+def _start_costs(starts, problem):
+    return jax.vmap(lambda y: jnp.sum(residuals(y, problem) ** 2))(starts)
+
+
+@persistent
+def _source_core(y0, origin, problem, rtol, atol, max_steps):
+    """One LM solve of ``residuals`` from ``y0`` and what the source fit reads at its end,
+    in one compiled function that the loose solves and the polish share; its trace is
+    kept across processes (``caustic_fit.persistent``), so the leaves of the pytrees
+    go out as lists."""
+    leaves = jax.tree_util.tree_leaves
+    value, result, cost, steps = lm_solve(y0, problem, residuals, rtol, atol, max_steps)
+    sigma, cov = covariance_sigma(value, problem, data_rows, jnp.sum(problem.weight))
+    return {"value": leaves(value), "result": leaves(result), "steps": steps, "cost": cost,
+            "origin_cost": jnp.sum(residuals(origin, problem) ** 2),
+            "noise": noise_scale(value, problem), "sigma": leaves(sigma), "covariance": cov,
+            "distances": distances(value, problem)[0]}
+
+
+def _source_solve(y0, origin, problem, rtol, atol, max_steps):
+    """``_source_core``, its pytrees rebuilt.
+
+    Returns:
+        dict: "value" (SourceParams), "result" (optx.RESULTS), "steps", "cost" (at the
+        end), "origin_cost" (at ``origin``, the grid start), "noise" (``_noise`` at the
+        end), "sigma" (SourceParams) and "covariance" (``_sigma`` of the data rows),
+        "distances" (P,) at the end.
+    """
+    out = _source_core(y0, origin, problem, rtol, atol, max_steps)
+    unflatten, like = jax.tree_util.tree_unflatten, jax.tree_util.tree_structure
+    for name in ("value", "sigma"):
+        out[name] = unflatten(like(y0), out[name])
+    out["result"] = unflatten(like(optx.RESULTS.successful), out["result"])
+    return out
+
+
+def start_grid(azimuths=24, inverse_distances=(0.0, 0.4, 0.8, 1.25, 1.7, 2.4, 3.5, 6.0)):
+    """A batched SourceParams over the (from_angle, inverse_distance) grid."""
+    a = np.linspace(-np.pi, np.pi, azimuths, endpoint=False)
+    aa, qq = np.meshgrid(a, np.asarray(inverse_distances, float), indexing="ij")
+    n = aa.size
+    # numpy leaves: taking one start is then no jax operation of its own (nor a compile)
+    return SourceParams(aa.ravel(), qq.ravel(), np.zeros((n, 2)), np.zeros(n), np.zeros(n))
+
+
+def _distinct(starts, order, keep, angle=np.radians(20), q=0.3):
+    """Indices of the ``keep`` best starts (in ``order``) that differ from each other."""
+    a = np.asarray(starts.from_angle)
+    b = np.asarray(starts.inverse_distance)
+    out = []
+    for i in order:
+        far = all(abs(np.angle(np.exp(1j * (a[i] - a[o])))) > angle or abs(b[i] - b[o]) > q
+                  for o in out)
+        if far:
+            out.append(int(i))
+        if len(out) == keep:
+            break
+    return out
+
+
+def _local_grids(starts, picks):
+    """Local grids about the starts ``picks``, batched to the size of ``starts``: per pick,
+    azimuths over one spacing of the grid's and inverse distances between the midpoints
+    to the neighbouring grid values."""
+    a = np.asarray(starts.from_angle, float)
+    q = np.asarray(starts.inverse_distance, float)
+    qs = np.unique(q)
+    da = 2 * np.pi / max(len(np.unique(a.round(12))), 1)
+    n, per = len(a), len(a) // len(picks)
+    na = max(2, int(round(np.sqrt(2 * per))))
+    nq = max(1, per // na)
+    out_a, out_q = [], []
+    for i in picks:
+        j = int(np.searchsorted(qs, q[i]))
+        lo = (qs[j - 1] + q[i]) / 2 if j > 0 else q[i] - (qs[min(j + 1, len(qs) - 1)] - q[i]) / 2
+        hi = (qs[j + 1] + q[i]) / 2 if j + 1 < len(qs) else q[i] + (q[i] - lo)
+        aa, qq = np.meshgrid(a[i] + da * (np.arange(na) + 0.5 - na / 2) / na,
+                             np.linspace(lo, hi, nq + 2)[1:-1] if nq > 1 else [q[i]],
+                             indexing="ij")
+        out_a.append(aa.ravel())
+        out_q.append(qq.ravel())
+    fa, fq = np.concatenate(out_a), np.concatenate(out_q)
+    fill = n - len(fa)  # the rest of the batch: the picks themselves again
+    fa = np.concatenate([fa, np.resize(a[picks], fill)])
+    fq = np.concatenate([fq, np.resize(q[picks], fill)])
+    return SourceParams(fa, fq, np.zeros((n, 2)), np.zeros(n), np.zeros(n))
+
+
+def normalized(params):
+    """The same source with from_angle in (-pi, pi].
+
+    inverse_distance is left as fitted, negative too: q < 0 is light converging toward a
+    point, continuous through q = 0 with parallel light from the same azimuth (see
+    ``caustic_fit.source``). Folding it to (from_angle + pi, -q), the same homogeneous
+    point, would reverse the light: a sun fitted at q = -0.001 came out 180 degrees off.
+    """
+    a = float(np.angle(np.exp(1j * float(params.from_angle))))
+    return eqx.tree_at(lambda p: p.from_angle, params, jnp.asarray(a))
+
+
+@dataclasses.dataclass(frozen=True)
+class SourceFitOptions:
+    """How ``fit_source`` searches and solves (the pipeline's settings, in model units).
+
+    Attributes:
+        samples: first-hit grid size of the model curves.
+        robust_scale: Cauchy scale, length units (None: 1% of the mean radius).
+        coverage_weight: weight of the coverage residuals against the point residuals.
+        frame_sigma: prior sigma of the frame correction, as fractions: shift / mean
+            radius, rotation (rad), log scale. A circle's rotation is held at 0.
+        azimuths, inverse_distances: the start grid (``start_grid``), scored in one batch
+            on ``score_points`` of the points (evenly thinned) with the Cauchy scale
+            ``score_scale`` (fraction of the mean radius) and the coverage weight
+            ``score_coverage``; LM runs from the ``keep`` best that differ from each other.
+        rtol, atol, max_steps: LM settings (the nearest-point assignment changes in
+            jumps, so the last digits come slowly).
+    """
+
+    samples: int = 720
+    robust_scale: float | None = None
+    coverage_weight: float = 0.05
+    frame_sigma: tuple[float, float, float] = (0.005, 0.005, 0.005)
+    azimuths: int = 24
+    inverse_distances: tuple[float, ...] = (0.0, 0.4, 0.8, 1.25, 1.7, 2.4, 3.5, 6.0)
+    keep: int = 3
+    score_scale: float = 0.05
+    score_coverage: float = 1.0
+    score_points: int = 256
+    rtol: float = 1e-6
+    atol: float = 1e-8
+    max_steps: int = 200
+
+
+@dataclasses.dataclass(frozen=True)
+class SourceFit:
+    """The result of ``fit_source``.
+
+    Attributes:
+        params: the best ``SourceParams`` (``normalized``).
+        sigma: ``SourceParams`` of standard deviations (0 where held).
+        converged, message: the verdict; the message is "" when converged.
+        cost, start_cost: at the end and at the grid start (both with the final priors).
+        alternatives: other solved starts within 1% of the best cost whose source differs.
+        steps: LM steps over both passes.
+        noise: the robust residual scale of the points, length units.
+        covariance: in the order of ``ravel_pytree(params)``.
+        distances: (P,) signed distances of the points to the fitted caustics, length.
+        problem: the ``FitProblem`` of the last pass.
+    """
+
+    params: SourceParams
+    sigma: SourceParams
+    converged: bool
+    message: str
+    cost: float
+    start_cost: float
+    alternatives: list
+    steps: int
+    noise: float
+    covariance: np.ndarray
+    distances: np.ndarray
+    problem: FitProblem
+
+
+def fit_source(points, wall, bounces=1, options=SourceFitOptions()):
+    """Estimate the source (and a frame correction) from ridge points.
+
+    Arguments:
+        points: (P, 2) ridge points in the cavity frame, length units.
+        wall: the wall (held fixed).
+        bounces: bounces in the model.
+        options: ``SourceFitOptions``.
+
+    Returns:
+        A ``SourceFit``. A fit that does not converge is reported with converged False
+        and the solver's message, never raised.
+    """
+    require_x64("fit_source")
+    o = options
+    points = np.asarray(points, float).reshape(-1, 2)
+    problem = make_problem(points, wall, bounces, o.samples, o.robust_scale,
+                           o.coverage_weight, o.frame_sigma)
+    starts = start_grid(o.azimuths, o.inverse_distances)
+    # The starts are scored with a wider robust scale and the coverage counted in full (a
+    # symmetric chamfer cost): with the fit's own narrow scale every point of a wrong
+    # start saturates the loss and the ranking says little about the basin. A few hundred
+    # points rank the basins as well as all of them, at a fraction of the cost.
+    radius = float(wall.mean_radius())
+    few = points[np.linspace(0, len(points) - 1, min(len(points), o.score_points)).round()
+                 .astype(int)] if len(points) else points
+    scoring = make_problem(few, wall, bounces, o.samples, o.score_scale * radius,
+                           o.score_coverage, o.frame_sigma, noise=0.003 * radius)
+    score = np.asarray(_start_costs(starts, scoring))
+    order = np.argsort(np.where(np.isfinite(score), score, np.inf))
+    # A second round on local grids about twice as many candidates (the same batch size,
+    # so the same compiled scorer): it ranks the basins better than the grid's spacing
+    # lets the first round do, and the LM starts nearer their minima.
+    local = _local_grids(starts, _distinct(starts, order, 2 * o.keep))
+    score = np.asarray(_start_costs(local, scoring))
+    starts = local
+    order = np.argsort(np.where(np.isfinite(score), score, np.inf))
+    chosen = _distinct(starts, order, o.keep)
+    # The starts are solved loosely (their basins are told apart long before the last
+    # digits), then the best is polished; the tolerances are traced, so one compiled
+    # solver serves both.
+    loose = (jnp.asarray(max(o.rtol, 1e-3)), jnp.asarray(max(o.atol, 1e-5)), o.max_steps)
+    solved = [_source_solve(take(starts, i), take(starts, i), problem, *loose)
+              for i in chosen]
+    cost = np.array([float(s["cost"]) if np.isfinite(float(s["cost"])) else np.inf
+                     for s in solved])
+    best = int(np.argmin(cost))
+    first = solved[best]
+    # Second pass: the priors weighted by the residual scale the data show.
+    noise = max(float(first["noise"]), 1e-9 * radius)
+    problem = eqx.tree_at(lambda p: p.noise, problem, jnp.asarray(noise))
+    out = _source_solve(first["value"], take(starts, chosen[best]), problem,
+                        jnp.asarray(o.rtol), jnp.asarray(o.atol), o.max_steps)
+    params, sigma, final = out["value"], out["sigma"], float(out["cost"])
+    failed = first["result"] if first["result"] != optx.RESULTS.successful else out["result"]
+    converged, message = verdict(failed, final, float(out["origin_cost"]), (params, sigma))
+    q, sq = float(params.inverse_distance), float(sigma.inverse_distance)
+    if converged and q < -3 * sq:
+        # No lamp or sun sends converging light; within its sigma of 0 it is parallel light.
+        converged, message = False, (f"the fitted light converges (inverse_distance {q:.4f} "
+                                     f"+- {sq:.4f} < 0): no lamp or sun fits the ridges")
+    close = [normalized(solved[i]["value"]) for i in range(len(solved)) if i != best
+             and cost[i] <= 1.01 * cost[best]
+             and abs(float(solved[i]["value"].inverse_distance - params.inverse_distance)) > 0.02]
+    return SourceFit(
+        params=normalized(params), sigma=sigma, converged=converged, message=message,
+        cost=final, start_cost=float(out["origin_cost"]), alternatives=close,
+        steps=int(first["steps"]) + int(out["steps"]), noise=noise,
+        covariance=np.asarray(out["covariance"]),
+        distances=np.asarray(out["distances"])[: len(points)], problem=problem)
+
+
+def correlation_factor(residuals, max_lag=30):
+    """Variance inflation 1 + 2 sum_k rho_k of residuals in their order along the ridges.
+
+    Ridge points are spaced about a pixel apart while the noise that moves them is blurred
+    over the PSF and the extractor's scale, so neighbours move together and the
+    covariance of independent rows is too small by about this factor (the sum stops at
+    the first lag whose autocorrelation is not positive). Returns a float >= 1.
+    """
+    r = np.asarray(residuals, float)
+    r = r[np.isfinite(r)] - np.median(r[np.isfinite(r)]) if r.size else r
+    if r.size < 4 * max_lag:
+        return 1.0
+    var = float(np.mean(r * r))
+    if var <= 0:
+        return 1.0
+    tau = 1.0
+    for k in range(1, max_lag + 1):
+        rho = float(np.mean(r[k:] * r[:-k])) / var
+        if rho <= 0:
+            break
+        tau += 2 * rho
+    return tau

@@ -1,0 +1,230 @@
+"""estimate-source on one photo: measure, fit the source, measure the reflectivity, and
+the JSON document.
+
+Data flow: linear luminance (``photo.image``) -> outline, plane map and ridge points
+(``pipeline.measure``) -> source fit (``fit.source``) -> reflectivity
+(``fit.reflectivity``) -> ``PhotoFit`` with its JSON document.
+"""
+
+import dataclasses
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from caustic_fit.errors import RunError
+from caustic_fit.fit.reflectivity import estimate_reflectivity
+from caustic_fit.fit.source import SourceFit, SourceFitOptions, correlation_factor, fit_source
+from caustic_fit.photo.ridges import wall_band_px
+from caustic_fit.pipeline.measure import Measurement, measure, px_per_unit
+from caustic_fit.specs import wall_to_dict
+
+__all__ = ["PhotoFit", "data_frame_px", "estimate_photo", "finite_or_null", "fit_options",
+           "photo_doc", "reflectivity_doc", "source_doc", "source_position"]
+
+
+@dataclasses.dataclass(frozen=True)
+class PhotoFit:
+    """Everything one photo's source fit produced.
+
+    Attributes:
+        photo: the photo's name as given. lum: (H, W) float32 linear luminance.
+        measurement: the ``Measurement`` (outline, plane map, ridges, points).
+        wall: the model's wall. bounces: bounces in the model.
+        fit: the ``SourceFit``, its sigmas inflated by the residuals' correlation.
+        residual_px: (P,) signed distances of the points to the fitted caustics, px.
+        reflectivity: the reflectivity table or None. doc: the JSON document.
+    """
+
+    photo: str
+    lum: np.ndarray
+    measurement: Measurement
+    wall: object
+    bounces: int
+    fit: SourceFit
+    residual_px: np.ndarray
+    reflectivity: dict | None
+    doc: dict
+
+    @property
+    def outline(self):
+        return self.measurement.outline
+
+    @property
+    def plane_map(self):
+        return self.measurement.plane_map
+
+    @property
+    def points(self):
+        return self.measurement.points
+
+
+def fit_options(settings, wall):
+    """The ``SourceFitOptions`` of a pipeline's ``Settings`` for ``wall``."""
+    s, st, so, r, fr = (settings.model, settings.starts, settings.solver, settings.robust,
+                        settings.frame)
+    return SourceFitOptions(
+        samples=s.samples, robust_scale=r.scale * float(wall.mean_radius()),
+        coverage_weight=r.coverage_weight,
+        frame_sigma=(fr.shift_sigma, math.radians(fr.rotation_sigma_deg), fr.scale_sigma),
+        azimuths=st.azimuths, inverse_distances=st.inverse_distances, keep=st.keep,
+        score_scale=st.score_scale, score_coverage=st.score_coverage_weight,
+        rtol=so.rtol, atol=so.atol, max_steps=so.max_steps)
+
+
+def estimate_photo(lum, wall, settings, bounces=None, outline=None, photo="photo",
+                   similarity=False, reflectivity=True, camera=None):
+    """Run estimate-source on one luminance image.
+
+    Arguments:
+        lum: (H, W) float32 linear luminance (undistorted).
+        wall: the cavity. settings: ``load_settings("estimate-source")``.
+        bounces: bounces in the model (default settings.model.bounces).
+        outline: an ``ImageEllipse`` by hand, or None to find it.
+        similarity: map a top-down view without stretch (``measure``).
+        reflectivity: measure the reflectivity (where the settings enable it).
+        camera: a ``Camera`` (the photo already undistorted with it) or None; with it an
+            oblique view is mapped by the plane's homography (``measure``).
+
+    Returns:
+        A ``PhotoFit``; its ``doc`` is the JSON document. A fit that does not converge
+        is returned with ``doc["fit"]["converged"]`` False (the caller decides the exit).
+
+    Raises:
+        RunError, InputError: see ``measure``; RunError too when too few ridge points lie
+            on the best-fitting caustic.
+    """
+    bounces = settings.model.bounces if bounces is None else int(bounces)
+    m = measure(lum, wall, settings, outline, similarity, camera)
+    res = fit_source(m.points, wall, bounces, fit_options(settings, wall))
+    scale = px_per_unit(m.plane_map)
+    d = res.distances * scale
+    inlier = np.abs(d) <= settings.robust.scale * float(wall.mean_radius()) * scale
+    few = inlier.sum() < max(10, settings.extraction.min_inlier_fraction * len(d))
+    if res.converged and few:
+        # Ridge points that no caustic of the model passes through: edges, glints, noise.
+        raise RunError(f"no caustic ridges found: only {int(inlier.sum())} of {len(d)} ridge "
+                       "points lie on the best-fitting model caustic")
+    # Neighbouring ridge points share their noise: the sigmas of independent rows are
+    # inflated by the residuals' correlation along the ridges (only the inliers: an
+    # outlier's offset is no noise).
+    tau = correlation_factor(d[inlier])
+    res = dataclasses.replace(
+        res, sigma=jax.tree_util.tree_map(lambda v: v * math.sqrt(tau), res.sigma),
+        covariance=res.covariance * tau)
+    refl = None
+    if reflectivity and settings.reflectivity.enabled:
+        refl = reflectivity_doc(lum, m, wall, res, bounces)
+    doc = photo_doc(photo, m, wall, res, bounces, d, inlier, tau, refl)
+    return PhotoFit(str(photo), lum, m, wall, bounces, res, d, refl, doc)
+
+
+def photo_doc(photo, m, wall, res, bounces, d, inlier, tau, refl):
+    """The JSON document of one photo's estimate (see the README), NaN-free."""
+    src, src_px = source_doc(res, wall, m.plane_map)
+    scale = px_per_unit(m.plane_map)
+    return finite_or_null({
+        "photo": str(photo),
+        "source": src,
+        "source_px": src_px,
+        "cavity": wall_to_dict(wall),
+        "outline": m.outline.to_dict(),
+        "reflectivity": refl,
+        "fit": {"converged": res.converged,
+                "rms_px": float(np.sqrt(np.mean(d[inlier] ** 2))) if inlier.any() else None,
+                "points": int(len(m.points)), "inliers": int(inlier.sum()), "bounces": bounces,
+                "noise_px": res.noise * scale, "correlation_factor": tau,
+                "cost": res.cost, "start_cost": res.start_cost, "steps": res.steps,
+                "frame": _frame_doc(res.params, res.problem),
+                "alternatives": [{"from_deg": math.degrees(float(a.from_angle)),
+                                  "inverse_distance": float(a.inverse_distance)}
+                                 for a in res.alternatives],
+                "message": res.message or "converged"},
+    })
+
+
+def source_position(params, wall, cov):
+    """(x, y) of the source in the wall's frame and its 2 x 2 covariance; None for
+    parallel light (inverse_distance 0)."""
+    if float(params.inverse_distance) <= 0:
+        return None, None
+    xy, J = (np.asarray(v) for v in _position_jacobian(params, wall))
+    return xy, J @ cov @ J.T
+
+
+@eqx.filter_jit
+def _position_jacobian(params, wall):
+    # jitted: op by op, each array operation of the source and its Jacobian is a compile
+    # (or a cache lookup) of its own in a new process, tens of milliseconds in all
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    where = lambda v: unravel(v).source(wall).position  # noqa: E731
+    return where(flat), jax.jacfwd(where)(flat)
+
+
+@eqx.filter_jit
+def _source_of(params, wall):
+    return params.source(wall)  # jitted, as _position_jacobian
+
+
+@jax.jit
+def _to_data_frame(params, xy, free):
+    # jitted: op by op, each of the few array operations is a compile (or a cache lookup)
+    # of its own in a new process, and the reflectivity calls this for several shapes
+    return params.to_data_frame(xy, free)
+
+
+def data_frame_px(params, problem, pmap, xy):
+    """Model-frame points (..., 2) -> pixels, through the fitted frame correction."""
+    data = np.asarray(_to_data_frame(params, jnp.asarray(xy), problem.frame_free))
+    return pmap.to_image(data)
+
+
+def source_doc(result, wall, pmap):
+    """The "source" table of a ``SourceFit`` and the source's pixel (or None)."""
+    p, s, cov = result.params, result.sigma, result.covariance
+    q, sq = float(p.inverse_distance), float(s.inverse_distance)
+    xy, cxy = source_position(p, wall, cov)
+    # Parallel within its uncertainty: the position would be a number without meaning.
+    parallel = xy is None or q <= 2 * sq
+    q = max(q, 0.0)  # a fit just past parallel light (converging within its sigma)
+    doc = {"kind": "parallel" if parallel else "point",
+           "inside": bool(q > 1.0),
+           "x": None if parallel else float(xy[0]), "y": None if parallel else float(xy[1]),
+           "from_deg": math.degrees(float(p.from_angle)), "inverse_distance": q,
+           "sigma": {"from_deg": math.degrees(float(s.from_angle)), "inverse_distance": sq,
+                     "x": None if parallel else float(math.sqrt(max(cxy[0, 0], 0.0))),
+                     "y": None if parallel else float(math.sqrt(max(cxy[1, 1], 0.0)))}}
+    px = None if parallel else data_frame_px(p, result.problem, pmap, xy[None])[0].tolist()
+    return doc, px
+
+
+def finite_or_null(obj):
+    """``obj`` with every NaN or infinity replaced by None: a fit that failed half-way
+    reports null where it has no number, never NaN."""
+    if isinstance(obj, dict):
+        return {k: finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_or_null(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def _frame_doc(params, problem):
+    shift, rotation, log_scale = (np.asarray(v) for v in params.frame(problem.frame_free))
+    return {"shift": shift.tolist(), "rotation_deg": math.degrees(float(rotation)),
+            "scale": math.exp(float(log_scale))}
+
+
+def reflectivity_doc(lum, m, wall, res, bounces):
+    """The reflectivity table of one photo's ``Measurement`` and ``SourceFit``: value and
+    sigma, or null values with the reason."""
+    params, problem, pmap = res.params, res.problem, m.plane_map
+    to_image = lambda xy: data_frame_px(params, problem, pmap, xy)  # noqa: E731
+    out = estimate_reflectivity(lum, to_image, wall, _source_of(params, wall), bounces,
+                                psf_sigma_px=float(np.median(m.ridges.sigma)),
+                                wall_band_px=wall_band_px(m.outline))
+    return {"value": out["value"], "sigma": out["sigma"], "bounces_used": out["bounces_used"],
+            "reason": out["reason"]}

@@ -1,0 +1,138 @@
+"""One photo's measurement: its outline, the plane map, the ridges and the ridge points in
+the cavity frame."""
+
+import dataclasses
+import math
+
+import numpy as np
+
+from caustic_fit.errors import RunError
+from caustic_fit.photo.ellipse import ImageEllipse
+from caustic_fit.photo.outline import find_outlines, floor_below_rim
+from caustic_fit.photo.plane import PlaneMap, footprint_ellipse, plane_homography, plane_map
+from caustic_fit.photo.ridges import Ridges, extract_ridges, wall_band_px
+
+__all__ = ["Measurement", "measure", "photo_ridges", "px_per_unit", "similarity_map"]
+
+
+def px_per_unit(pmap):
+    """The plane map's mean scale at the cavity frame's origin, px per length unit (for a
+    homography the scale changes across the plane: this is the one at the wall's centre)."""
+    H = pmap.H
+    w = H[2, 2]  # the origin (0, 0, 1) maps to H[:, 2]
+    J = (H[:2, :2] - np.outer(H[:2, 2] / w, H[2, :2])) / w
+    return math.sqrt(abs(np.linalg.det(J)))
+
+
+def similarity_map(ellipse, wall):
+    """The top-down map with no stretch: the wall's centre onto the outline's, x along +u,
+    y along -v, one scale (the outline's mean radius over the wall's).
+
+    The affine map of ``outline.plane_map`` would absorb a wall's own ellipticity into
+    the map; fitting the wall's shape needs the undistorted one.
+    """
+    a, b = ellipse.axes
+    h = ((a - b) / (a + b)) ** 2
+    mean_px = (a + b) / 2 * (1 + 3 * h / (10 + math.sqrt(4 - 3 * h)))  # Ramanujan
+    s = mean_px / float(wall.mean_radius())
+    c = np.asarray(wall.pose.center, float)
+    H = np.array([[s, 0.0, ellipse.center[0] - s * c[0]],
+                  [0.0, -s, ellipse.center[1] + s * c[1]], [0.0, 0.0, 1.0]])
+    return PlaneMap(H, "affine")
+
+
+def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None, **options):
+    """Outline, plane map and ridges of one luminance image.
+
+    Arguments:
+        lum: (H, W) float32 linear luminance (undistorted if a camera is known).
+        wall: the cavity (``caustic_fit.specs.wall_from_spec``).
+        outline: an ``outline.ImageEllipse`` given by hand, or None to find it.
+        camera: a ``camera.Camera`` or None. With it, an oblique view (the rim found
+            off the plane's outline's centre, or an outline of a circular wall
+            that is not round) is mapped by the plane's homography
+            (``outline.plane_homography``); otherwise, and always without a camera, by
+            the affine map of a top-down view.
+        options: keyword options of ``extract_ridges`` (min_length, rel_low, ...).
+
+    Returns:
+        (ellipse, plane_map, Ridges).
+
+    Raises:
+        RunError: no outline found. InputError: the cavity does not fit the outline, or
+            an oblique view with a camera of a wall that is not a circle.
+    """
+    rim = None
+    if outline is None:
+        cx, cy, A, B, _ = footprint_ellipse(wall)
+        outline, rim = find_outlines(lum, cavity_aspect=B / A)
+    a, b = outline.axes
+    # Oblique: the rim's image displaced from the plane's (the same wall curve higher up;
+    # in a top-down view the two are concentric to a pixel), or a round wall's outline
+    # flattened by more than 2% (a top-down view is round to the outline's 0.2%).
+    shift = 0.0 if rim is None else math.hypot(rim.center[0] - outline.center[0],
+                                               rim.center[1] - outline.center[1])
+    round_wall = type(wall).__name__ == "Circle"
+    oblique = shift > max(1.0, 0.005 * a) or (round_wall and b < 0.98 * a)
+    if camera is not None and oblique:
+        if rim is not None and round_wall:
+            # The floor predicted from the rim's pose: the candidates often miss it.
+            floor, _ = floor_below_rim(lum, rim, wall, camera.K)
+            outline = floor or outline
+        pmap = plane_homography(outline, wall, camera.K, rim)
+    else:
+        pmap = plane_map(outline, wall)
+    mask = outline.mask(lum.shape, wall_band_px(outline))
+    if not mask.any():
+        raise RunError("the outline leaves no floor inside its wall band")
+    return outline, pmap, extract_ridges(lum, mask, correct_bias=correct_bias, **options)
+
+
+@dataclasses.dataclass(frozen=True)
+class Measurement:
+    """What one photo shows, before any fit.
+
+    Attributes:
+        outline: the caustic plane's outline, ``ImageEllipse`` (pixels).
+        plane_map: ``PlaneMap`` between pixels and the cavity frame.
+        ridges: the ``Ridges`` found inside the outline (pixels).
+        points: (P, 2) ridge points in the cavity frame, length units (thinned to at
+            most ``settings.extraction.max_points``).
+    """
+
+    outline: ImageEllipse
+    plane_map: PlaneMap
+    ridges: Ridges
+    points: np.ndarray
+
+
+def measure(lum, wall, settings, outline=None, similarity=False, camera=None):
+    """Outline, plane map, ridges and the ridge points in the cavity frame of one photo.
+
+    Arguments:
+        lum: (H, W) float32 linear luminance (undistorted).
+        wall: the cavity. settings: ``Settings`` (its ``extraction`` table).
+        outline: an ``ImageEllipse`` by hand, or None to find it.
+        similarity: map a top-down view by ``similarity_map`` (no stretch), as a wall
+            whose shape is fitted needs.
+        camera: a ``Camera`` or None (see ``photo_ridges``).
+
+    Returns:
+        ``Measurement``.
+
+    Raises:
+        RunError: no outline, or "no caustic ridges found". InputError: the cavity spec
+            does not fit the outline.
+    """
+    ex = settings.extraction
+    ellipse, pmap, r = photo_ridges(lum, wall, outline, ex.correct_bias, camera,
+                                    min_length=ex.min_length_px)
+    if similarity and pmap.kind == "affine":
+        pmap = similarity_map(ellipse, wall)
+    if len(r) < 10:
+        raise RunError("no caustic ridges found inside the outline")
+    points = pmap.to_plane(r.points)
+    keep = np.arange(len(points))
+    if len(points) > ex.max_points:  # evenly thinned, so the fit's cost stays bounded
+        keep = np.linspace(0, len(points) - 1, ex.max_points).round().astype(int)
+    return Measurement(ellipse, pmap, r, points[keep])
