@@ -149,12 +149,13 @@ def main():
             th_jax = jax.numpy.asarray(theta_grid(m_jax))
             th_np = theta_grid(m_np)
             repeats = 3 if args.quick else 11
-            jax_rate = best_rate(lambda: jax.block_until_ready(job(wall, src, th_jax, n)),
+            jax_rate = best_rate(lambda: jax.block_until_ready(job(wall, src, th_jax, n)),  # noqa: B023
                                  m_jax * n, repeats)
-            all_rate = best_rate(lambda: jax.block_until_ready(cf.caustics(wall, src, th_jax, n)),
+            all_rate = best_rate(lambda: jax.block_until_ready(cf.caustics(wall, src, th_jax, n)),  # noqa: B023, E501
                                  m_jax * n, repeats)
-            np_rate = best_rate(lambda: np_caustic(name, source, th_np, n), m_np * n,
+            np_rate = best_rate(lambda: np_caustic(name, source, th_np, n), m_np * n,  # noqa: B023
                                 1 if args.quick else 3)
+            # (the lambdas above are called at once, inside this iteration: B023 does not apply)
             # The two must compute the same thing: compare on the numpy grid.
             got = cf.caustics(wall, src, th_np, n)
             want, drawn = np_caustic(name, source, th_np, n)

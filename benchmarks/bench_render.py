@@ -117,7 +117,8 @@ def main():
     print("flux per order, numpy:      ", np.round(flux_np, 2))
     print("flux per order, caustic-fit:", np.round(flux_2, 2), "agree" if agree else "DISAGREE")
     inside = img_np > 0
-    print(f"image: relative L1 difference {np.abs(img_2 - img_np)[inside].sum() / img_np.sum():.3f} "
+    l1 = np.abs(img_2 - img_np)[inside].sum() / img_np.sum()
+    print(f"image: relative L1 difference {l1:.3f} "
           f"(Monte Carlo noise of two independent renders)")
 
     print("\nother scenes, caustic-fit, 2 threads:")

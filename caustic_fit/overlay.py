@@ -72,7 +72,8 @@ def draw_fit(path, pf, samples=2000):
     pts = pf.plane_map.to_image(pf.points)
     t = np.clip(np.abs(pf.residual_px) / (3 * noise), 0, 1)
     for (u, v), w in zip(pts, t):
-        cv2.circle(im, (int(round(u * 16)), int(round(v * 16))), 16, (0, int(255 * (1 - w)), int(255 * w)),
+        cv2.circle(im, (int(round(u * 16)), int(round(v * 16))), 16,
+                   (0, int(255 * (1 - w)), int(255 * w)),
                    -1, cv2.LINE_AA, 4)
     h, w_ = im.shape[:2]
     centre = np.asarray(e.center)

@@ -49,7 +49,8 @@ def draw_caustic(ax, wall, source, result, bounces=None, rays=0, title=None):
         k = max(bounces) - 1
         pick = np.linspace(0, result.theta1.shape[0], rays, endpoint=False).astype(int)
         hits = np.asarray(result.hits[k])[pick]
-        ends = hits + np.asarray(result.chord[k])[pick, None] * np.asarray(result.directions[k])[pick]
+        chord = np.asarray(result.chord[k])[pick, None]
+        ends = hits + chord * np.asarray(result.directions[k])[pick]
         lit = np.asarray(result.lit)[pick]
         for a, b in zip(hits[lit], ends[lit]):
             ax.plot([a[0], b[0]], [a[1], b[1]], color="#7fa7d9", lw=0.4, alpha=0.6)
@@ -110,7 +111,7 @@ def load_figure(path):
     try:
         data = tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError) as err:
-        raise errors.InputError(f"cannot read {path}: {err}")
+        raise errors.InputError(f"cannot read {path}: {err}") from None
     panels = []
     for i, panel in enumerate(data.get("panel", [])):
         wall = specs.wall_from_spec(panel["cavity"])
@@ -158,7 +159,8 @@ def save_paper_figures(out, samples=4000):
 
 def _describe(panel):
     s = specs.source_to_dict(panel["source"], panel["wall"])
-    where = f"S = ({s['x']:g}, {s['y']:g})" if s["kind"] == "point" else f"from {s['from_deg']:g} deg"
+    where = (f"S = ({s['x']:g}, {s['y']:g})" if s["kind"] == "point"
+             else f"from {s['from_deg']:g} deg")
     shown = panel["show"] or list(range(1, panel["bounces"] + 1))
     bounces = f"{min(shown)}-{max(shown)}" if len(shown) > 1 else f"{shown[0]}"
     return f"{where}, bounce {bounces}"

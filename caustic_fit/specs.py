@@ -71,7 +71,8 @@ def parse_spec(text):
         try:
             spec[key.strip()] = float(value)
         except ValueError:
-            raise InputError(f"malformed spec {text!r}: {value.strip()!r} is not a number")
+            raise InputError(
+                f"malformed spec {text!r}: {value.strip()!r} is not a number") from None
     return spec
 
 
@@ -89,7 +90,7 @@ def _load_table(text, table, folder):
     try:
         data = tomllib.loads(path.read_text())
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
-        raise InputError(f"cannot read {path}: {err}")
+        raise InputError(f"cannot read {path}: {err}") from None
     return dict(data.get(table, data))
 
 
@@ -161,7 +162,7 @@ def wall_from_spec(spec):
             return Ellipse(values["a"], values["b"], pose)
         return Fourier(values["r0"], c, s, pose)
     except ValueError as err:
-        raise InputError(f"cavity {kind}: {err}")
+        raise InputError(f"cavity {kind}: {err}") from None
 
 
 def source_from_spec(spec, wall):

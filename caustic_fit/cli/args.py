@@ -23,7 +23,7 @@ def int_at_least(minimum):
         try:
             value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
         if value < minimum:
             raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
         return value
@@ -36,7 +36,7 @@ def finite_float(text):
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
     return value
@@ -55,7 +55,7 @@ def ray_count(text):
     try:
         value = int(float(text))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of rays, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a number of rays, got {text!r}") from None
     if value < 1 or float(text) != value:
         raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text!r}")
     return value

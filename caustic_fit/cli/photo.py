@@ -15,7 +15,7 @@ from caustic_fit.photo.calibration import (
 )
 from caustic_fit.photo.ellipse import parse_outline
 from caustic_fit.photo.image import decode, read_photo
-from caustic_fit.photo.ridges import MIN_LENGTH
+from caustic_fit.photo.ridges import MIN_LENGTH, RidgeOptions
 from caustic_fit.pipeline.measure import photo_ridges
 from caustic_fit.specs import wall_from_spec
 
@@ -87,7 +87,7 @@ def outline_arg(text):
     try:
         return parse_outline(text)
     except InputError as err:
-        raise InputError(f"--{err}")
+        raise InputError(f"--{err}") from None
 
 
 def run_ridges(args):
@@ -104,11 +104,13 @@ def run_ridges(args):
         raise RunError(f"{args.photo}: the photo is uniform: no cup, no caustic")
     if args.min_length < 0:
         raise InputError(f"--min-length: must be >= 0, got {args.min_length:g}")
-    options = {"min_length": args.min_length}
-    if args.no_relative_floor:
-        options.update(rel_low=0.0, rel_high=0.0, adapt_noise=False)
+    if args.no_relative_floor:  # thresholds from the measured noise alone
+        options = RidgeOptions(min_length=args.min_length, rel_low=0.0, rel_high=0.0,
+                               adapt_noise=False)
+    else:
+        options = RidgeOptions(min_length=args.min_length)
     ellipse, pmap, r = photo_ridges(lum, wall, ellipse, not args.no_bias_correction, camera,
-                                    **options)
+                                    options)
     if args.overlay:
         draw_ridges(args.overlay, lum, ellipse, r)
     if len(r) == 0:

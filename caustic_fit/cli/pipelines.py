@@ -65,8 +65,10 @@ def add_commands(sub):
     p.add_argument("scenes", nargs="+", metavar="SCENE", help="scene TOML files or names")
     p.add_argument("--repeats", type=int_at_least(1), default=1, metavar="N",
                    help="renders per scene with different noise seeds (default 1)")
-    p.add_argument("--rays", type=ray_count, metavar="N", help="rays per render (default: the scene's)")
-    p.add_argument("--pipeline", metavar="TOML", help="settings overriding pipelines/roundtrip.toml")
+    p.add_argument("--rays", type=ray_count, metavar="N",
+                   help="rays per render (default: the scene's)")
+    p.add_argument("--pipeline", metavar="TOML",
+                   help="settings overriding pipelines/roundtrip.toml")
     p.add_argument("--json", metavar="PATH", help="write the table as JSON ('-': stdout)")
     p.set_defaults(func=run_roundtrip)
 

@@ -133,7 +133,8 @@ def distances(params, problem, wall=None, euclid=0.0):
     # and, for the coverage term, curve to point); written per component, it is fused
     # with the two argmins rather than stored as a (P, S, 2) array (3-4x faster).
     gap2 = ((points[:, :1] - samples[None, :, 0]) ** 2 + (points[:, 1:] - samples[None, :, 1]) ** 2
-            + jnp.where(drawn, 0.0, jnp.inf)[None] + jnp.where(problem.weight > 0, 0.0, jnp.inf)[:, None])
+            + jnp.where(drawn, 0.0, jnp.inf)[None]
+            + jnp.where(problem.weight > 0, 0.0, jnp.inf)[:, None])
     nearest = jnp.argmin(gap2, axis=1)
     closest = jnp.argmin(gap2, axis=0)
     k, j = nearest // m, nearest % m

@@ -112,7 +112,7 @@ def load_camera(path):
             w, h, rms = t["width"], t["height"], float(t.get("rms_px", float("nan")))
     except (KeyError, ValueError, TypeError, OSError, UnicodeDecodeError, cv2.error,
             tomllib.TOMLDecodeError) as err:
-        raise InputError(f"camera {path}: {err}")
+        raise InputError(f"camera {path}: {err}") from None
     K, d = np.asarray(K, float), np.asarray(d, float).ravel()
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 \
             or not np.all(np.isfinite(d)) or not (int(w) > 0 and int(h) > 0):
@@ -135,12 +135,14 @@ def board_from_spec(text):
             parts.append(item)
     spec = parse_spec(text.split(":", 1)[0] + ":" + ",".join(parts))
     if spec.pop("kind") != "charuco":
-        raise InputError(f"board {text!r}: expected charuco:squares_x=..,squares_y=..,square=..,marker=..")
+        raise InputError(f"board {text!r}: expected "
+                         "charuco:squares_x=..,squares_y=..,square=..,marker=..")
     unknown = set(spec) - _BOARD_KEYS
     missing = {"squares_x", "squares_y", "square", "marker"} - set(spec)
     if unknown or missing:
-        raise InputError(f"board {text!r}: " + (f"unknown key {', '.join(sorted(unknown))}" if unknown
-                                                else f"missing {', '.join(sorted(missing))}"))
+        what = (f"unknown key {', '.join(sorted(unknown))}" if unknown
+                else f"missing {', '.join(sorted(missing))}")
+        raise InputError(f"board {text!r}: {what}")
     nx, ny = int(spec["squares_x"]), int(spec["squares_y"])
     if nx < 3 or ny < 3 or nx != spec["squares_x"] or ny != spec["squares_y"]:
         raise InputError(f"board {text!r}: squares_x and squares_y must be whole numbers >= 3")

@@ -39,7 +39,8 @@ def _check_gamma(gamma):
         try:
             gamma = float(gamma)
         except ValueError:
-            raise InputError(f"gamma must be 'srgb', 'linear' or a number > 0, got {gamma!r}")
+            raise InputError(f"gamma must be 'srgb', 'linear' or a number > 0, "
+                             f"got {gamma!r}") from None
     if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not np.isfinite(gamma) \
             or gamma <= 0:
         raise InputError(f"gamma must be 'srgb', 'linear' or a number > 0, got {gamma!r}")
@@ -67,7 +68,8 @@ def to_luminance(image, gamma="srgb", name="image"):
     """
     gamma = _check_gamma(gamma)
     a = np.asarray(image)
-    if a.dtype == bool or not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
+    numeric = np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)
+    if a.dtype == bool or not numeric:
         raise InputError(f"{name}: expected an array of numbers, got dtype {a.dtype}")
     if a.ndim == 3 and a.shape[2] == 1:
         a = a[:, :, 0]

@@ -206,7 +206,7 @@ def plane_homography(ellipse, wall, K, rim=None):
             by one outline: a one-parameter family of poses gives the same image).
     """
     if type(wall).__name__ != "Circle":
-        raise InputError("an oblique view with --camera needs a circular cavity (one outline "
+        raise InputError("an oblique view with a camera needs a circular cavity (one outline "
                          "does not fix the pose of an elliptical footprint)")
     R = float(wall.mean_radius())
     poses = circle_poses(ellipse, np.asarray(K, float), R)

@@ -69,7 +69,8 @@ def one(path, settings, seed=None, rays=None, photo=None, keep=False):
                rms_px=doc["fit"]["rms_px"], px_per_mm=px_per_unit(pf.plane_map))
     t, s = row["truth"], doc["source"]
     if t["xy"] is not None and s["x"] is not None:
-        row["position_error_px"] = math.hypot(s["x"] - t["xy"][0], s["y"] - t["xy"][1]) * row["px_per_mm"]
+        miss = math.hypot(s["x"] - t["xy"][0], s["y"] - t["xy"][1])
+        row["position_error_px"] = miss * row["px_per_mm"]
     return (row, pf) if keep else row
 
 

@@ -97,9 +97,9 @@ def _read(path, where):
         with open(path, "rb") as f:
             return tomllib.load(f)
     except tomllib.TOMLDecodeError as err:
-        raise InputError(f"{where}: not valid TOML ({err})")
+        raise InputError(f"{where}: not valid TOML ({err})") from None
     except UnicodeDecodeError:
-        raise InputError(f"{where}: not valid TOML (not UTF-8 text)")
+        raise InputError(f"{where}: not valid TOML (not UTF-8 text)") from None
 
 
 def _value(kind, value, where):

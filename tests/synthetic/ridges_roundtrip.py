@@ -49,7 +49,7 @@ def truth_curves(sidecar, bounces=None):
 def special_points(runs, radius=EXCLUDE_PX):
     """Cusps (the curve turns back) and crossings (another branch within 1 px), px (k, 2)."""
     out = []
-    for _, q, s in runs:
+    for _, q, _s in runs:
         d = np.diff(q[::20], axis=0)
         if len(d) >= 2:
             cos = np.einsum("ij,ij->i", d[1:], d[:-1]) / np.maximum(
