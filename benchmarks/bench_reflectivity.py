@@ -20,7 +20,7 @@ import numpy as np
 
 import caustic_fit
 from caustic_fit import render
-from caustic_fit.fit.reflectivity import estimate_reflectivity
+from caustic_fit.fit.reflectivity import ReflectivityOptions, estimate_reflectivity
 from caustic_fit.photo.image import to_luminance
 
 caustic_fit.configure()  # float64, one CPU device per core, the compile cache
@@ -49,7 +49,8 @@ def run_case(scene, **options):
     lum = to_luminance(res.image, gamma=2.2)
     cam = scene.camera
     return estimate_reflectivity(lum, lambda xy: np.asarray(cam.project(jnp.asarray(xy))),
-                                 scene.wall, scene.source, scene.bounces, **options)
+                                 scene.wall, scene.source, scene.bounces,
+                                 ReflectivityOptions(**options))
 
 
 def main():
@@ -66,14 +67,14 @@ def main():
             t = time.perf_counter()
             e = run_case(scene, **options)
             label = source + (" (rim known)" if options else "")
-            if e["value"] is None:
-                print(f"{label:<22} {r:4.2f} {'None':>16}  {e['reason']}")
+            if e.value is None:
+                print(f"{label:<22} {r:4.2f} {'None':>16}  {e.reason}")
                 continue
-            pull = (e["value"] - r) / e["sigma"] if e["sigma"] else float("nan")
+            pull = (e.value - r) / e.sigma if e.sigma else float("nan")
             pulls.append(pull)
-            h = "-" if e["height"] is None else f"{e['height']:.0f}"
-            print(f"{label:<22} {r:4.2f} {e['value']:7.3f} +- {e['sigma']:5.3f} {pull:6.2f} "
-                  f"{h:>7}  {e['bounces_used']} {e['points_used']}  "
+            h = "-" if e.height is None else f"{e.height:.0f}"
+            print(f"{label:<22} {r:4.2f} {e.value:7.3f} +- {e.sigma:5.3f} {pull:6.2f} "
+                  f"{h:>7}  {e.bounces_used} {e.points_used}  "
                   f"({time.perf_counter() - t:.0f} s)",
                   flush=True)
     if pulls:

@@ -1,6 +1,6 @@
 """The library's two errors; the command line turns them into exit codes 2 and 1."""
 
-__all__ = ["InputError", "RunError"]
+__all__ = ["InputError", "OutlineNotFound", "RunError"]
 
 
 class InputError(ValueError):
@@ -9,3 +9,7 @@ class InputError(ValueError):
 
 class RunError(RuntimeError):
     """The work ran but failed: a fit that did not converge, a photo with no caustic."""
+
+
+class OutlineNotFound(RunError):
+    """No outline of the caustic plane was found in a photo (it can be given by hand)."""

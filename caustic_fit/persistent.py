@@ -24,6 +24,8 @@ import equinox as eqx
 import jax
 import numpy as np
 
+__all__ = ["persistent"]
+
 _LIBRARIES = ("jax", "jaxlib", "equinox", "lineax", "optimistix")
 
 

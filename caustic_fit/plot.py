@@ -13,6 +13,9 @@ import numpy as np
 from caustic_fit import errors, files, specs
 from caustic_fit.optics import caustic as model
 
+__all__ = ["draw_caustic", "load_figure", "paper_figure_files", "save_caustic_plot",
+           "save_paper_figures"]
+
 _COLORS = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2")
 
 

@@ -23,7 +23,10 @@ import numpy as np
 
 from caustic_fit.errors import InputError
 from caustic_fit.optics.source import Source
-from caustic_fit.optics.wall import Circle, Ellipse, Fourier, Pose
+from caustic_fit.optics.wall import AbstractWall, Circle, Ellipse, Fourier, Pose
+
+__all__ = ["check_source", "data_dir", "parse_spec", "source_from_spec", "source_to_dict",
+           "wall_from_spec", "wall_to_dict"]
 
 
 def data_dir(name):
@@ -57,7 +60,7 @@ _REQUIRED = {
 }
 
 
-def parse_spec(text):
+def parse_spec(text: str) -> dict:
     """``"kind:key=value,key=value"`` -> ``{"kind": kind, key: float, ...}``."""
     kind, sep, rest = text.partition(":")
     kind = kind.strip().lower()
@@ -136,7 +139,7 @@ def _fourier_coefficients(values):
     return c, s, {f"{t}{k}" for t, k in orders}
 
 
-def wall_from_spec(spec):
+def wall_from_spec(spec: str | dict) -> Circle | Ellipse | Fourier:
     """Build a wall from a spec string, a TOML file or name, or a dict.
 
     Raises:
@@ -165,7 +168,7 @@ def wall_from_spec(spec):
         raise InputError(f"cavity {kind}: {err}") from None
 
 
-def source_from_spec(spec, wall):
+def source_from_spec(spec: str | dict, wall: AbstractWall) -> Source:
     """Build a source from a spec string, a TOML file, or a dict (see the module doc).
 
     ``wall`` is needed for ``polar`` sources, whose distance is relative to its mean

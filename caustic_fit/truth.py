@@ -3,9 +3,9 @@
 It holds every scene and camera parameter, the source's pixel, the outlines of the
 caustic plane and of the rim in pixels, and the model's caustic curves of each bounce in
 pixels, each point flagged with whether the render really lights it and whether the
-camera sees it. The curves come from the envelope model (``caustic_fit.caustic``), for
+camera sees it. The curves come from the envelope model (``caustic_fit.optics.caustic``), for
 evaluation only: this module is not part of the renderer, which must stay independent of
-the model (``render.py`` imports nothing of it).
+the model (``caustic_fit.render`` imports nothing of it).
 
 Which caustic points the render lights (3D geometry; the 2D model draws every point that
 a 2D ray touches). Rays of one 2D ray differ by their slope; the one that reaches a
@@ -26,14 +26,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from caustic_fit.optics import caustic as model
-from caustic_fit.render.tracer import Orthographic, Pinhole, WallKernel, camera_matrix
+from caustic_fit.render import Orthographic, Pinhole, WallKernel, camera_matrix
+
+__all__ = ["TRUTH_SAMPLES", "camera_dict", "caustic_truth", "lit_flags", "outline", "project",
+           "sidecar", "visible_flags"]
 
 TRUTH_SAMPLES = 2048  # first-hit angles of the model's caustics in the sidecar
-
-
-def _model_caustics(*args):
-    # the model's entry point (named ``caustics``; ``caustic`` in older versions)
-    return (getattr(model, "caustics", None) or getattr(model, "caustic"))(*args)
 
 
 def caustic_truth(scene, samples=TRUTH_SAMPLES):
@@ -42,7 +40,7 @@ def caustic_truth(scene, samples=TRUTH_SAMPLES):
     Returns:
         (result, lit, visible): the ``Caustic``; lit (N, M) and visible (N, M) bool.
     """
-    result = _model_caustics(scene.wall, scene.source, model.theta_grid(samples), scene.bounces,
+    result = model.caustics(scene.wall, scene.source, model.theta_grid(samples), scene.bounces,
                            scene.reflectivity)
     return result, lit_flags(scene, result), visible_flags(scene, np.asarray(result.points))
 

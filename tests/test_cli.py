@@ -111,3 +111,16 @@ def test_installed_command_reports_bad_input_without_a_traceback(tmp_path):
                            "point:x=0,y=0"], capture_output=True, text=True, cwd=tmp_path)
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
+
+
+def test_no_outline_is_exit_1_and_the_line_names_the_flag_that_mends_it(capsys, tmp_path):
+    """A photo of noise has no cup: the library says no outline was found, and the
+    command line adds the flag that gives it by hand (library errors name no flag)."""
+    import cv2
+
+    path = tmp_path / "noise.png"
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(path), rng.integers(0, 255, (200, 200), dtype=np.uint8))
+    code, _, err = run(capsys, "estimate-source", str(path), "--cavity", "circle:radius=40")
+    assert code == 1 and err.count("\n") == 1
+    assert "no outline of a cup floor" in err and "--outline cx,cy,a,b,angle_deg" in err

@@ -13,7 +13,13 @@ import numpy as np
 import pytest
 
 from caustic_fit import render
-from caustic_fit.fit.reflectivity import estimate_reflectivity, focusing, geometry, lamp_weight
+from caustic_fit.fit.reflectivity import (
+    ReflectivityOptions,
+    estimate_reflectivity,
+    focusing,
+    geometry,
+    lamp_weight,
+)
 from caustic_fit.photo.image import to_luminance
 
 
@@ -34,11 +40,12 @@ def estimate(scene, bounces=None, **options):
     cam = scene.camera
     return estimate_reflectivity(lum, lambda xy: np.asarray(cam.project(jnp.asarray(xy))),
                                  scene.wall, scene.source,
-                                 scene.bounces if bounces is None else bounces, **options)
+                                 scene.bounces if bounces is None else bounces,
+                                 ReflectivityOptions(**options))
 
 
 def no_nan(out):
-    for key, value in out.items():
+    for key, value in vars(out).items():
         if isinstance(value, float):
             assert math.isfinite(value), key
 
@@ -51,13 +58,13 @@ def test_reflectivity_of_an_interior_lamp(r):
     the error within 3 sigma."""
     out = estimate(make_scene(r))
     no_nan(out)
-    assert out["reason"] is None
-    assert out["bounces_used"] == [1, 2]
-    assert abs(out["value"] - r) <= 0.05
-    assert 0.005 < out["sigma"] < 0.1
-    assert abs(out["value"] - r) <= 3 * out["sigma"]
+    assert out.reason is None
+    assert out.bounces_used == [1, 2]
+    assert abs(out.value - r) <= 0.05
+    assert 0.005 < out.sigma < 0.1
+    assert abs(out.value - r) <= 3 * out.sigma
     # the lamp height is fitted on the way (30 mm); loose, it is a by-product
-    assert 15 < out["height"] < 60
+    assert 15 < out.height < 60
 
 
 @pytest.mark.slow  # a 2e7-ray render; bench_roundtrip checks the same scene end to end
@@ -71,9 +78,9 @@ def test_a_faint_second_order_is_not_biased_high():
     scene = render.load_scene(render.scene_path("roundtrip/interior-07"))
     out = estimate(scene, psf_sigma_px=float(scene.sensor["psf_sigma_px"]))
     no_nan(out)
-    assert out["bounces_used"] == [1, 2]
-    assert abs(out["value"] - 0.5) <= 0.05
-    assert abs(out["value"] - 0.5) <= 3 * out["sigma"]
+    assert out.bounces_used == [1, 2]
+    assert abs(out.value - 0.5) <= 0.05
+    assert abs(out.value - 0.5) <= 3 * out.sigma
 
 
 def test_one_bounce_is_none_with_a_reason():
@@ -83,13 +90,13 @@ def test_one_bounce_is_none_with_a_reason():
     cam = scene.camera
     to_image = lambda xy: np.asarray(cam.project(jnp.asarray(xy)))  # noqa: E731
     one = estimate_reflectivity(lum, to_image, scene.wall, scene.source, 1)
-    assert one["value"] is None and one["sigma"] is None
-    assert "only one bounce" in one["reason"]
+    assert one.value is None and one.sigma is None
+    assert "only one bounce" in one.reason
     # a model with two orders on a photo that shows one: the second is not visible
     two = estimate_reflectivity(lum, to_image, scene.wall, scene.source, 2)
     no_nan(two)
-    assert two["value"] is None and two["sigma"] is None
-    assert "one bounce order" in two["reason"] or "no bounce order" in two["reason"]
+    assert two.value is None and two.sigma is None
+    assert "one bounce order" in two.reason or "no bounce order" in two.reason
 
 
 def test_bad_input_is_none_not_nan():
@@ -99,11 +106,11 @@ def test_bad_input_is_none_not_nan():
     lum = np.zeros((800, 800), np.float32)
     lum[0, 0] = np.nan
     out = estimate_reflectivity(lum, to_image, scene.wall, scene.source, 2)
-    assert out["value"] is None and out["reason"]
+    assert out.value is None and out.reason
     flat = np.full((800, 800), 0.1, np.float32)
     out = estimate_reflectivity(flat, to_image, scene.wall, scene.source, 2)
     no_nan(out)
-    assert out["value"] is None and out["reason"]
+    assert out.value is None and out.reason
 
 
 def test_focusing_factor_is_parametrisation_free_and_matches_a_circle():

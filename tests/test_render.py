@@ -1,4 +1,4 @@
-"""Tests of the renderer (caustic_fit/render.py) and of its sidecar (caustic_fit/truth.py).
+"""Tests of the renderer (caustic_fit/render/) and of its sidecar (caustic_fit/truth.py).
 
 The references are independent of the renderer: the model's walls (their own exits and
 signed distances), OpenCV's projection, closed forms for the flux of a centred lamp and

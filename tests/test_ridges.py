@@ -6,7 +6,7 @@ import pytest
 from caustic_fit import cli, render, truth
 from caustic_fit.photo.image import to_luminance
 from caustic_fit.photo.outline import ImageEllipse
-from caustic_fit.photo.ridges import extract_ridges, wall_band_px
+from caustic_fit.photo.ridges import RidgeOptions, extract_ridges, wall_band_px
 from tests.synthetic.ridges_roundtrip import evaluate, summary
 
 
@@ -86,7 +86,7 @@ def render12():
     return lum, doc, band, e.mask(lum.shape, band)
 
 
-OFF = {"rel_low": 0.0, "rel_high": 0.0, "min_length": 0.0, "adapt_noise": False}
+OFF = RidgeOptions(rel_low=0.0, rel_high=0.0, min_length=0.0, adapt_noise=False)
 
 
 def test_floors_keep_the_render_caustic(render12):
@@ -94,8 +94,9 @@ def test_floors_keep_the_render_caustic(render12):
     (coverage and share within 3 px as with them off); the minimum length loses little."""
     lum, doc, band, mask = render12
     on = summary(evaluate(extract_ridges(lum, mask).points, doc, band))
-    off = summary(evaluate(extract_ridges(lum, mask, **OFF).points, doc, band))
-    floors = summary(evaluate(extract_ridges(lum, mask, min_length=0.0).points, doc, band))
+    off = summary(evaluate(extract_ridges(lum, mask, OFF).points, doc, band))
+    floors = summary(evaluate(extract_ridges(lum, mask, RidgeOptions(min_length=0.0)).points,
+                              doc, band))
     assert on["within3"] >= off["within3"] - 0.02
     assert floors["coverage"] >= off["coverage"] - 0.02
     # known loss (0.035 measured): short duplicate chains beside a strong ridge, where
@@ -107,7 +108,7 @@ def test_floors_keep_the_render_caustic(render12):
 def test_min_length(render12):
     lum, doc, band, mask = render12
     for L in (15.0, 40.0):
-        r = extract_ridges(lum, mask, min_length=L)
+        r = extract_ridges(lum, mask, RidgeOptions(min_length=L))
         assert r.polylines
         for ln in r.polylines:
             assert np.hypot(*np.diff(r.points[ln], axis=0).T).sum() >= L
@@ -126,7 +127,7 @@ def test_jpeg_texture_is_not_ridges(render12):
     im = np.clip((g + 0.03 * tex / tex.std()) * 255, 0, 255).astype(np.uint8)
     ok, buf = cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, 60])
     jpg = to_luminance(cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE), gamma=2.2)
-    r_off = extract_ridges(jpg, mask, **OFF)
+    r_off = extract_ridges(jpg, mask, OFF)
     r_on = extract_ridges(jpg, mask)
     ev_off, ev_on = evaluate(r_off.points, doc, band), evaluate(r_on.points, doc, band)
     off, on = summary(ev_off), summary(ev_on)

@@ -8,7 +8,7 @@ traceback (``CAUSTIC_FIT_DEBUG=1`` shows it for an internal error).
 import os
 import sys
 
-from caustic_fit.cli.args import PROG
+from caustic_fit.cli.args import PROG, message
 from caustic_fit.cli.parser import build_parser
 from caustic_fit.config import configure
 from caustic_fit.errors import InputError, RunError
@@ -29,7 +29,7 @@ def main(argv=None):
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
     except RunError as err:
-        print(f"{PROG}: failed: {err}", file=sys.stderr)
+        print(f"{PROG}: failed: {message(err)}", file=sys.stderr)
         return 1
     except OSError as err:
         print(f"{PROG}: error: {err.strerror or err}: {err.filename or ''}".rstrip(": "),

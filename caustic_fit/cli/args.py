@@ -4,9 +4,25 @@ value or a one-line message."""
 import argparse
 import math
 
-__all__ = ["PROG", "Parser", "finite_float", "int_at_least", "ray_count", "unit_interval"]
+from caustic_fit.errors import OutlineNotFound
+
+__all__ = ["PROG", "Parser", "finite_float", "int_at_least", "message", "ray_count",
+           "unit_interval"]
 
 PROG = "caustic-fit"
+
+
+# What the command line adds to a library error: the flag that mends it.
+_HINTS = {OutlineNotFound: " with --outline cx,cy,a,b,angle_deg"}
+
+
+def message(err):
+    """A library error's one line, with the flag that mends it where there is one."""
+    text = str(err)
+    for kind, hint in _HINTS.items():
+        if isinstance(err, kind):
+            text += hint
+    return text
 
 
 class Parser(argparse.ArgumentParser):

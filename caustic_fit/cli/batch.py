@@ -7,7 +7,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from caustic_fit.cli.args import PROG
+from caustic_fit.cli.args import PROG, message
 from caustic_fit.errors import InputError, RunError
 
 __all__ = ["each_photo", "progress_bar"]
@@ -43,7 +43,7 @@ def each_photo(photos, work, what):
                     code = max(code, 1)
             except (InputError, RunError, OSError) as err:
                 kind = 1 if isinstance(err, RunError) else 2
-                text = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
+                text = err.strerror if isinstance(err, OSError) and err.strerror else message(err)
                 named = text if str(photo) in text else f"{photo}: {text}"
                 print(f"{PROG}: {'failed' if kind == 1 else 'error'}: {named}", file=sys.stderr)
                 doc = {"photo": str(photo), "error": text, "exit_code": kind}

@@ -7,7 +7,7 @@ from caustic_fit import truth
 from caustic_fit.cli.args import int_at_least, ray_count
 from caustic_fit.errors import InputError
 from caustic_fit.files import write_json
-from caustic_fit.render.tracer import CHUNK, load_scene, render, scene_path, write_image
+from caustic_fit.render import CHUNK, load_scene, render, scene_path, write_image
 
 __all__ = ["add_commands"]
 

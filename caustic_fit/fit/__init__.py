@@ -7,16 +7,21 @@ source fit's multi-start search), ``cavity`` (the wall fit over several photos),
 """
 
 from caustic_fit.fit.cavity import CavityFit, CavityFitOptions, fit_cavity
-from caustic_fit.fit.reflectivity import estimate_reflectivity
+from caustic_fit.fit.reflectivity import (
+                                          ReflectivityEstimate,
+                                          ReflectivityOptions,
+                                          estimate_reflectivity,
+)
 from caustic_fit.fit.residuals import FitProblem, SourceParams, make_problem
 from caustic_fit.fit.source import (
-                                    SourceFit,
-                                    SourceFitOptions,
-                                    correlation_factor,
-                                    fit_source,
-                                    start_grid,
+                                          SourceFit,
+                                          SourceFitOptions,
+                                          correlation_factor,
+                                          fit_source,
+                                          start_grid,
 )
 
-__all__ = ["CavityFit", "CavityFitOptions", "FitProblem", "SourceFit", "SourceFitOptions",
-           "SourceParams", "correlation_factor", "estimate_reflectivity", "fit_cavity",
-           "fit_source", "make_problem", "start_grid"]
+__all__ = ["CavityFit", "CavityFitOptions", "FitProblem", "ReflectivityEstimate",
+           "ReflectivityOptions", "SourceFit", "SourceFitOptions", "SourceParams",
+           "correlation_factor", "estimate_reflectivity", "fit_cavity", "fit_source",
+           "make_problem", "start_grid"]

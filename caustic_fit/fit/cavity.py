@@ -8,22 +8,19 @@ row on the wall's mean radius and, for a Fourier wall, barrier rows that keep it
 The size: the caustic is scale-free (scale the wall and the source together and it
 scales with them), so the photos measure the wall's shape, not its size; the size is the
 cavity spec's (its mean radius), held by a tight prior. Each photo's frame scale is free
-instead: the similarity map takes its scale from the outline, and the outline's mean
-radius is off by 0.1% on the ellipse renders and by up to 1.2% on the Fourier ones (an
-ellipse fitted to a wall that is none). With the frame scale held, that error went into
-the wall: both axes of the ellipse came out 0.16-0.20% large, while the ridge points
-themselves lie within 1e-4 of their radius of the true caustics.
+instead: the similarity map takes its scale from the outline, whose mean radius is off
+by more than the ridge points are (an ellipse fitted to a wall that is none), and with
+the frame scale held that error went into the wall's axes.
 
-The start: for an ellipse the outline's wall is close, and the stages (``STAGES``: a
-wide Cauchy scale, then the fit's own) take it from there. A Fourier wall of order 4 with
-deformations of 1% of R at each order has its curvature off by up to 20% in the outline's
-wall (orders 3 and 4 are not in an ellipse: rho = h + h'' weighs order k by k^2 - 1),
-which deforms every caustic; from there, the joint fit failed on most model-point cases,
-even from the true sources. So ``fit_cavity`` searches first: each photo's source at a
-wide Cauchy scale (``search_sources``), then orders 3 and 4 over a grid of walls ranked by
-their joint cost (``search_wall``), the sources again with the best wall, the grid again,
-and the stages from the best walls in turn. A fit that ends with a photo's caustics
-missing its ridges (``min_inliers``) is reported as not converged.
+The start: for an ellipse the outline's wall is close, and the stages (``STAGES``: a wide
+Cauchy scale, then the fit's own) take it from there. A Fourier wall of order 3 or more has
+its curvature far off in the outline's wall (its higher orders are not in an ellipse, and
+rho = h + h'' weighs order k by k^2 - 1), which deforms every caustic; from there the joint
+fit lands in a wrong basin, even from the true sources. So ``fit_cavity`` searches first:
+each photo's source at a wide Cauchy scale (``search_sources``), then orders 3 and 4 over a
+grid of walls ranked by their joint cost (``search_wall``), the sources again with the best
+wall, the grid again, and the stages from the best walls in turn. A fit that ends with a
+photo's caustics missing its ridges (``min_inliers``) is reported as not converged.
 """
 import dataclasses
 
@@ -44,6 +41,11 @@ from caustic_fit.fit.residuals import (
 from caustic_fit.fit.solver import covariance_sigma, lm_solve, take, total_cost, verdict
 from caustic_fit.fit.source import SourceFitOptions, fit_source, normalized
 from caustic_fit.optics.wall import Ellipse, Fourier, Pose
+
+__all__ = ["JOINT_FRAME_FREE", "SEARCH_SCALE", "STAGES", "CavityFit", "CavityFitOptions",
+           "CavityParams", "CavityProblem", "cavity_data_rows", "cavity_residuals", "fit_cavity",
+           "needs_search", "photo_costs", "photo_stats", "search_sources", "search_wall",
+           "shape_of", "stack_problems", "wall_of", "wall_scores"]
 
 # Frame flags of the joint fit (shift x, shift y, rotation, log scale): the scale is free
 # (the size is the spec's, see the module docstring); the rotation is held, as the wall's
@@ -174,12 +176,10 @@ def search_sources(photos, wall, scale):
     ``fit.fit_source``'s multi-start at a Cauchy scale of ``scale`` (fraction of the
     mean radius), its starts ranked at that scale too.
 
-    With a wall far off (the order-2 part of an order-4 wall: its curvature off by up to
-    20%), the model caustic is deformed everywhere and at the fit's own scale (1% of R)
-    only the parts that happen to match count: the source landed in a wrong basin (up to
-    160 degrees and 3 in inverse_distance off) in most photos of model-point cases. At
-    10% of R nearly every point counts and the deformations average out: the source came
-    within 10 degrees and 0.2 in inverse_distance in 3 of the 4 photos tried.
+    With a wall far off (the order-2 part of an order-4 wall), the model caustic is
+    deformed everywhere, and at the fit's own narrow scale only the parts that happen to
+    match count: the source lands in a wrong basin. At a wide scale nearly every point
+    counts and the deformations average out.
     """
     R = float(wall.mean_radius())
     out = []
@@ -237,13 +237,9 @@ def search_wall(template, sources, problem, amplitudes=WALL_AMPLITUDES, phases=W
     orders 3 and 4 every pair of points of the grid (``_ring``); higher orders then one at
     a time, each over the grid with the best so far.
 
-    The outline's wall has no orders above 2. On model points of order-4 walls with
-    deformations of 1% of R at each order, the stages from there ended worse than their
-    start in 2 of 2 cases even from the true sources (in 1 of 2 with ``distances``'
-    Euclidean rows in the wide stage); of the 81 walls of such a grid
-    (one amplitude) the outline's was ranked 73rd to 80th, while the grid point nearest
-    the truth was ranked 1st or 2nd (with the true sources or those of
-    ``search_sources``, at Cauchy scales of 10%, 3% and 1% of R alike).
+    The outline's wall has no orders above 2, and the stages from it end in a wrong
+    basin; ranked by the joint cost, the grid point nearest the truth comes out near the
+    top and the outline's wall near the bottom, so the stages start from the best few.
     """
     order = int(template.c.shape[0]) + 1
     ring = _ring(float(template.mean_radius()), amplitudes, phases)
@@ -295,7 +291,8 @@ class CavityFitOptions:
             of the fitted caustics for the fit to count as converged (estimate-source's
             rule for "no caustic").
         good_inliers: the fraction that ends the tries (a fit in the right basin has
-            0.9 and more on model points with 5% outliers, one in a wrong basin 0.3-0.6).
+            nearly all of every photo's points on its caustics, one in a wrong basin far
+            fewer).
     """
 
     rtol: float = 1e-6
@@ -360,7 +357,8 @@ def _stack(sources):
     return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *sources)
 
 
-def fit_cavity(photos, template, sources, options=CavityFitOptions()):
+def fit_cavity(photos: list[FitProblem], template: Ellipse | Fourier, sources: list[SourceParams],
+               options: CavityFitOptions = CavityFitOptions()) -> CavityFit:
     """Fit the wall's shape jointly over photos of one wall lit from different places.
 
     Arguments:

@@ -113,15 +113,14 @@ def distances(params, problem, wall=None, euclid=0.0):
     beyond the dead zone of 3 noise widths (0 where it is not drawn).
 
     The distance is the projection on the model curve's normal at the refined foot point;
-    with ``euclid`` 1 (a traced 0/1 is allowed) it is unsigned and Euclidean instead: to
-    the refined point or the nearest sample, whichever is nearer. Where the model is far
-    off, points lie near its cusps and the ends of its drawn runs, where the normal turns
-    with the slightest change of the parameters and the projection jumps (on model points
-    of a Fourier wall: 0.1 to 2 mm for 1e-4 mm in a coefficient, and LM stopped where it
+    with ``euclid`` 1 (a traced 0/1 is allowed) it is unsigned and Euclidean instead: to the
+    refined point or the nearest sample, whichever is nearer. Where the model is far off,
+    points lie near its cusps and the ends of its drawn runs, where the normal turns with
+    the slightest change of the parameters and the projection jumps (LM then stops where it
     started); the Euclidean distance is continuous there, but misses the foot along the
-    curve by a little, which the projection does not feel (near the fit it is the less
-    precise: 0.033% of R against 0.007%). ``caustic_fit.cavity_fit`` uses it while the
-    wall is far off; Gauss-Newton on |d| is Gauss-Newton on d, so the two agree near the fit.
+    curve by a little, which the projection does not feel (so near the fit it is the less
+    precise). ``caustic_fit.fit.cavity`` uses it while the wall is far off; Gauss-Newton on
+    |d| is Gauss-Newton on d, so the two agree near the fit.
     """
     wall = problem.wall if wall is None else wall
     points = problem.points

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from jaxtyping import ArrayLike, Float
 
 from caustic_fit.config import require_x64
 from caustic_fit.fit.residuals import (
@@ -34,6 +35,7 @@ from caustic_fit.fit.residuals import (
     residuals,
 )
 from caustic_fit.fit.solver import covariance_sigma, lm_solve, take, verdict
+from caustic_fit.optics.wall import AbstractWall
 from caustic_fit.persistent import persistent
 
 
@@ -74,7 +76,9 @@ def _source_solve(y0, origin, problem, rtol, atol, max_steps):
     return out
 
 
-def start_grid(azimuths=24, inverse_distances=(0.0, 0.4, 0.8, 1.25, 1.7, 2.4, 3.5, 6.0)):
+def start_grid(azimuths: int = 24,
+               inverse_distances: tuple[float, ...] = (0.0, 0.4, 0.8, 1.25, 1.7, 2.4, 3.5, 6.0)
+               ) -> SourceParams:
     """A batched SourceParams over the (from_angle, inverse_distance) grid."""
     a = np.linspace(-np.pi, np.pi, azimuths, endpoint=False)
     aa, qq = np.meshgrid(a, np.asarray(inverse_distances, float), indexing="ij")
@@ -126,12 +130,12 @@ def _local_grids(starts, picks):
     return SourceParams(fa, fq, np.zeros((n, 2)), np.zeros(n), np.zeros(n))
 
 
-def normalized(params):
+def normalized(params: SourceParams) -> SourceParams:
     """The same source with from_angle in (-pi, pi].
 
     inverse_distance is left as fitted, negative too: q < 0 is light converging toward a
     point, continuous through q = 0 with parallel light from the same azimuth (see
-    ``caustic_fit.source``). Folding it to (from_angle + pi, -q), the same homogeneous
+    ``caustic_fit.optics.source``). Folding it to (from_angle + pi, -q), the same homogeneous
     point, would reverse the light: a sun fitted at q = -0.001 came out 180 degrees off.
     """
     a = float(np.angle(np.exp(1j * float(params.from_angle))))
@@ -202,7 +206,8 @@ class SourceFit:
     problem: FitProblem
 
 
-def fit_source(points, wall, bounces=1, options=SourceFitOptions()):
+def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int = 1,
+               options: SourceFitOptions = SourceFitOptions()) -> SourceFit:
     """Estimate the source (and a frame correction) from ridge points.
 
     Arguments:
@@ -274,7 +279,7 @@ def fit_source(points, wall, bounces=1, options=SourceFitOptions()):
         distances=np.asarray(out["distances"])[: len(points)], problem=problem)
 
 
-def correlation_factor(residuals, max_lag=30):
+def correlation_factor(residuals: Float[ArrayLike, " P"], max_lag: int = 30) -> float:
     """Variance inflation 1 + 2 sum_k rho_k of residuals in their order along the ridges.
 
     Ridge points are spaced about a pixel apart while the noise that moves them is blurred

@@ -28,8 +28,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from caustic_fit.optics.numerics import cross, dot, safe_div, safe_normalize, unit
+
+__all__ = ["CHUNK", "METHODS", "Caustic", "caustics", "drawn_segments", "theta_grid"]
 
 METHODS = ("autodiff", "coddington")
 
@@ -50,22 +53,22 @@ class Caustic(eqx.Module):
         intensity: (N,) weight r^k of bounce k, with r the reflectivity.
     """
 
-    theta1: jax.Array
-    points: jax.Array
-    lam: jax.Array
-    hits: jax.Array
-    directions: jax.Array
-    chord: jax.Array
-    drawn: jax.Array
-    lit: jax.Array
-    intensity: jax.Array
+    theta1: Float[Array, " M"]
+    points: Float[Array, "N M 2"]
+    lam: Float[Array, "N M"]
+    hits: Float[Array, "N M 2"]
+    directions: Float[Array, "N M 2"]
+    chord: Float[Array, "N M"]
+    drawn: Bool[Array, "N M"]
+    lit: Bool[Array, " M"]
+    intensity: Float[Array, " N"]
 
     @property
-    def bounces(self):
+    def bounces(self) -> int:
         return self.points.shape[0]
 
 
-def theta_grid(samples):
+def theta_grid(samples: int) -> Float[np.ndarray, " M"]:
     """The first-hit grid -pi + 2 pi j / M, j = 0..M-1 (M = ``samples``)."""
     return -np.pi + 2 * np.pi * np.arange(samples) / samples
 
@@ -136,12 +139,13 @@ CHUNK = 1024
 
 
 @eqx.filter_jit
-def caustics(wall, source, theta1, bounces, reflectivity=1.0, method="autodiff"):
+def caustics(wall: eqx.Module, source: eqx.Module, theta1: Float[ArrayLike, " M"], bounces: int,
+             reflectivity: float = 1.0, method: str = "autodiff") -> Caustic:
     """Caustic points of bounces 1..``bounces`` for the rays of first-hit angles ``theta1``.
 
     Arguments:
-        wall: a wall of ``caustic_fit.cavity`` (Circle, Ellipse, Fourier).
-        source: a ``caustic_fit.source.Source``.
+        wall: a wall of ``caustic_fit.optics.wall`` (Circle, Ellipse, Fourier).
+        source: a ``caustic_fit.optics.source.Source``.
         theta1: (M,) first-hit normal angles, radians (``theta_grid(M)`` for the full turn).
         bounces: number of reflections N >= 1 (a Python int; one compilation per value).
         reflectivity: r, the fraction of power kept at each reflection.
@@ -213,7 +217,7 @@ def _rays(wall, source, theta1, bounces, method):
     return points, lam, x, r, chord, drawn, lit
 
 
-def drawn_segments(result, periodic=True):
+def drawn_segments(result: Caustic, periodic: bool = True) -> list[list[tuple]]:
     """Split each bounce's drawn points into runs of consecutive grid points.
 
     Arguments:

@@ -9,6 +9,9 @@ back-propagates ``0 * inf = nan`` from the discarded branch).
 import jax
 import jax.numpy as jnp
 
+__all__ = ["cross", "dot", "perp", "safe_arctan2", "safe_div", "safe_norm", "safe_normalize",
+           "safe_sqrt", "unit"]
+
 
 def unit(angle):
     """Unit vector (cos, sin) of ``angle`` (radians); shape ``angle.shape + (2,)``.

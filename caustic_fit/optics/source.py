@@ -17,6 +17,8 @@ import jax.numpy as jnp
 
 from caustic_fit.optics.numerics import safe_arctan2, safe_div, safe_norm, unit
 
+__all__ = ["Source"]
+
 
 class Source(eqx.Module):
     """A homogeneous source point ``xyw`` = (X, Y, W) (see the module docstring)."""

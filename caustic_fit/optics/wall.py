@@ -24,6 +24,8 @@ import numpy as np
 
 from caustic_fit.optics.numerics import cross, dot, perp, safe_arctan2, safe_div, safe_sqrt, unit
 
+__all__ = ["AbstractWall", "Circle", "Ellipse", "Fourier", "Pose", "check_convex"]
+
 # The bracketed Newton iteration stops once no angle moves by more than the tolerance
 # (or after the step limit, which bisection alone would meet to 1e-12 rad); the two
 # differentiable steps below then take the error to machine precision.

@@ -11,8 +11,8 @@ from caustic_fit.photo.ellipse import ImageEllipse, parse_outline
 from caustic_fit.photo.image import read_photo, to_luminance
 from caustic_fit.photo.outline import find_outline, find_outlines
 from caustic_fit.photo.plane import PlaneMap, plane_homography, plane_map
-from caustic_fit.photo.ridges import Ridges, extract_ridges
+from caustic_fit.photo.ridges import RidgeOptions, Ridges, extract_ridges
 
-__all__ = ["Camera", "ImageEllipse", "PlaneMap", "Ridges", "calibrate", "extract_ridges",
-           "find_outline", "find_outlines", "load_camera", "parse_outline", "plane_homography",
-           "plane_map", "read_photo", "save_camera", "to_luminance"]
+__all__ = ["Camera", "ImageEllipse", "PlaneMap", "RidgeOptions", "Ridges", "calibrate",
+           "extract_ridges", "find_outline", "find_outlines", "load_camera", "parse_outline",
+           "plane_homography", "plane_map", "read_photo", "save_camera", "to_luminance"]

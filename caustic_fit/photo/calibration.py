@@ -36,6 +36,9 @@ from caustic_fit.errors import InputError, RunError
 from caustic_fit.files import write_atomic
 from caustic_fit.specs import parse_spec
 
+__all__ = ["MAX_RMS_PX", "Camera", "board_from_spec", "calibrate", "detect", "load_camera",
+           "save_camera"]
+
 MAX_RMS_PX = 1.0  # default refusal threshold of the calibration
 
 

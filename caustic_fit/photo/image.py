@@ -11,12 +11,16 @@ Failure: an unreadable file, an image that is empty or too small, or a bad optio
 ``caustic_fit.errors.InputError`` with one line that names the file (exit code 2).
 """
 
+import os
 from pathlib import Path
 
 import cv2
 import numpy as np
+from jaxtyping import Float
 
 from caustic_fit.errors import InputError
+
+__all__ = ["MIN_SIZE", "SUFFIXES", "decode", "read_photo", "to_luminance"]
 
 SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".webp")
 MIN_SIZE = 16  # px: smaller than this no outline or ridge can be measured
@@ -47,7 +51,8 @@ def _check_gamma(gamma):
     return float(gamma)
 
 
-def to_luminance(image, gamma="srgb", name="image"):
+def to_luminance(image: np.ndarray, gamma: str | float = "srgb",
+                 name: str = "image") -> Float[np.ndarray, "H W"]:
     """Convert an image array of any dtype to linear luminance.
 
     Arguments:
@@ -125,7 +130,8 @@ def decode(path):
     return img
 
 
-def read_photo(path, gamma="srgb", camera=None):
+def read_photo(path: str | os.PathLike, gamma: str | float = "srgb",
+               camera=None) -> Float[np.ndarray, "H W"]:
     """Read a photo file as linear luminance float32 (see the module docstring).
 
     Arguments:

@@ -7,7 +7,8 @@ curve; its image is (close to) an ellipse. ``find_outline`` finds it robustly:
    reduced to at most ``WORK_PX`` px, with their gradient directions and the connected
    edge chains they belong to. Canny's high threshold is the larger of the gradient's
    92nd percentile and 6 times its median (the noise's scale where most of the image is
-   flat: on a noisy 8-bit render the percentile alone leaves 20-35k edges, mostly noise).
+   flat: on a noisy render the percentile alone lets through so many noise edges that
+   the outline is lost among them).
 2. Sequential RANSAC of ellipses: exact conics through 5 edge points, scored by angular
    coverage (the share of 72 sectors of the ellipse that hold an inlier edge: an outline
    is long, a glint or a shadow arc is short); inliers are edge points within ``tol`` px
@@ -20,14 +21,13 @@ curve; its image is (close to) an ellipse. ``find_outline`` finds it robustly:
 3. Choice among the candidates, without mistaking the rim for the plane: the rim is the
    largest well-covered ellipse that has the band's other edge, a candidate of the same
    centre and shape 85-99% of its size (``_band_edges``; without one, the largest
-   well-covered ellipse: the cup's shadow on the table is larger than the rim, and was
-   taken for it in an oblique render and in the POV-Ray ring); the plane's outline is the
-   smallest candidate of the same
-   shape (axis ratio within 0.08) whose centre is displaced from the rim's only along the
-   rim's minor axis and by at most 0.03 a + 2.5 a sin(tilt) (the image of the same wall
-   curve lower down; sin(tilt) = sqrt(1 - (b/a)^2) for a circular cavity, so a top-down
-   view allows none). In a top-down orthographic view the plane's outline is the inner
-   edge of the rim band.
+   well-covered ellipse). The band matters: the cup's shadow on the table is a larger
+   well-covered ellipse than the rim and would otherwise be taken for it. The plane's
+   outline is the smallest candidate of the same shape (axis ratio within 0.08) whose
+   centre is displaced from the rim's only along the rim's minor axis and by at most
+   0.03 a + 2.5 a sin(tilt) (the image of the same wall curve lower down;
+   sin(tilt) = sqrt(1 - (b/a)^2) for a circular cavity, so a top-down view allows none).
+   In a top-down orthographic view the plane's outline is the inner edge of the rim band.
 4. Subpixel refinement on the full image: along 720 normals the strongest gradient within
    a few px, a parabola through it, and a least-squares ellipse with outlier rejection.
 
@@ -39,16 +39,18 @@ searches the rim's shape scaled and moved along its minor axis on the full image
 
 The map from pixels to the cavity frame is in ``caustic_fit.photo.plane``.
 
-Accuracy on renders: on an exactly antialiased disc ``refine`` is within 0.05 px. The
-renders' floor edge is not antialiased like a camera's (floor pixels by the wall miss the
-rim's share of their light, rim pixels are shaded at their centre), which moves the edge
-by F / (6 (F - rim)) px toward the darker side (F the floor's radiance there): up to
-0.34 px in the centre and 0.18% in the axes over the round-trip scenes; with the edge
-antialiased in the renderer, 0.13 px and 0.16%.
+Accuracy: ``refine`` finds an exactly antialiased edge without bias (a blurred step's
+steepest point is the edge itself in linear light). A render's floor edge is not
+antialiased like a camera's (floor pixels by the wall miss the rim's share of their
+light, rim pixels are shaded at their centre), which moves the edge by F / (6 (F - rim))
+px toward the darker side (F the floor's radiance there). The accuracy on renders is
+measured by benchmarks/bench_outline.py (docs/benchmarks.md).
 
 Angles of image ellipses follow OpenCV: ``angle_deg`` is the direction of the major axis
-``a``, measured from +u toward +v. Failure: ``RunError`` when no outline is found (exit
-1), ``InputError`` for a malformed ``--outline`` (exit 2).
+``a``, measured from +u toward +v. Failure: ``find_outlines`` raises ``RunError`` when no
+outline is found (the command's exit 1); the other searches return None (or no
+candidates) where they find nothing. A malformed ``--outline`` is ``InputError`` from
+``caustic_fit.photo.ellipse.parse_outline``.
 """
 
 import math
@@ -56,14 +58,17 @@ import math
 import cv2
 import numpy as np
 
-from caustic_fit.errors import RunError
+from caustic_fit.errors import OutlineNotFound
 from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.plane import circle_image, circle_poses
 
+__all__ = ["NO_OUTLINE", "SECTORS", "WORK_PX", "bright_arc", "choose_plane", "find_outline",
+           "find_outlines", "floor_below_rim", "inner_band_edge", "ransac_candidates", "refine",
+           "seam_below_rim"]
+
 WORK_PX = 800  # the longest side of the copy the RANSAC search runs on
 SECTORS = 72
-NO_OUTLINE = ("no outline of a cup floor or liquid surface found ({}); give it with "
-              "--outline cx,cy,a,b,angle")
+NO_OUTLINE = "no outline of a cup floor or liquid surface found ({}); give it by hand"
 
 
 def _conic_params(C):
@@ -151,15 +156,27 @@ def _batch_ellipses(q):
     return [np.where(bad, np.nan, z) for z in (u0, v0, a, b, t)]
 
 
-def _batch_score(params, pts, grad, tol):
+def _batch_score(params, pts, grad, tol, density):
     """Saturated coverage of K ellipses by edge points: sum over 72 sectors of
-    min(count, cap) / (72 cap), cap the count a fully supported sector would hold."""
+    min(count, cap) / (72 cap), cap the count a fully supported sector would hold.
+
+    Arguments:
+        params: (u0, v0, a, b, t) arrays (K,) of the ellipses (``_batch_ellipses``).
+        pts: (P, 2) edge points, px. grad: (P, 2) their unit gradients.
+        tol: inlier distance, px (Sampson).
+        density: edge points per edge pixel in ``pts`` (the share scored of a subsample,
+            1 for all edges): it sets cap, the points a fully supported sector holds.
+
+    Returns:
+        (K,) coverage in [0, 1].
+    """
     u0, v0, a, b, t = (z[:, None] for z in params)
     c, s = np.cos(t), np.sin(t)
     # a float32 pass without roots or divisions finds the few (ellipse, point) pairs that
     # can be inliers (a margin far above its rounding); the exact tests run on those only
     f32 = np.float32
-    du, dv = pts[None, :, 0].astype(f32) - u0.astype(f32), pts[None, :, 1].astype(f32) - v0.astype(f32)
+    du = pts[None, :, 0].astype(f32) - u0.astype(f32)
+    dv = pts[None, :, 1].astype(f32) - v0.astype(f32)
     c32, s32 = c.astype(f32), s.astype(f32)
     x, y = du * c32 + dv * s32, dv * c32 - du * s32
     xa, yb = x * (1 / a ** 2).astype(f32), y * (1 / b ** 2).astype(f32)
@@ -181,11 +198,8 @@ def _batch_score(params, pts, grad, tol):
     # edge density: points per px of perimeter in the subsample
     a, b = params[2], params[3]
     per = np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))
-    cap = np.maximum(per / SECTORS * _DENSITY[0], 1.0)
+    cap = np.maximum(per / SECTORS * density, 1.0)
     return np.minimum(counts, cap[:, None]).sum(1) / (SECTORS * cap)
-
-
-_DENSITY = [1.0]  # subsampled edge points per edge pixel (set per call)
 
 
 def _chain_samples(lab, rng, n, min_size=30):
@@ -228,8 +242,19 @@ def _chain_fits(pts, lab, min_size=60):
 def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_coverage=0.25):
     """Sequential RANSAC ellipses of a (reduced) image's edges (module docstring, step 2).
 
+    Arguments:
+        lum: (H, W) float32 linear luminance (the reduced copy of ``find_outlines``).
+        rng: a ``numpy.random.Generator``; None for one seeded with 0 (repeatable).
+        iterations: ellipses tried per round (5-point samples and chain fits).
+        tol: inlier distance, px (Sampson); the search scores at 2 tol.
+        rounds: at most this many candidates.
+        min_coverage: stop when the round's best ellipse covers less of its sectors.
+
     Returns:
-        list of (ImageEllipse, coverage), best first per round.
+        list of (``ImageEllipse`` in pixels of ``lum``, coverage in [0, 1]), one per round
+        in the order found (each the best of its round, its inliers removed before the
+        next). Fewer than ``rounds``, possibly none, where the edges run out or the
+        coverage falls below ``min_coverage``: nothing is raised.
     """
     rng = np.random.default_rng(0) if rng is None else rng
     pts, grad, lab = _edges(lum)
@@ -241,7 +266,7 @@ def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_cove
         # score on a subsample: the coverage needs a couple of thousand points, not all
         sub = rng.choice(len(pts), min(len(pts), 2000), replace=False)
         sp, sg = pts[sub], grad[sub]
-        _DENSITY[0] = len(sub) / len(pts)
+        density = len(sub) / len(pts)  # subsampled edge points per edge pixel
         n_chain = (2 * iterations) // 3
         idx = _chain_samples(lab, rng, n_chain)
         n_free = iterations - (0 if idx is None else n_chain)
@@ -258,7 +283,8 @@ def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_cove
         if not ok.any():
             break
         params = [z[ok] for z in params]
-        score = np.concatenate([_batch_score([z[i:i + 100] for z in params], sp, sg, 2 * tol)
+        score = np.concatenate([_batch_score([z[i:i + 100] for z in params], sp, sg, 2 * tol,
+                                             density)
                                 for i in range(0, len(params[0]), 100)])
         k = int(np.argmax(score))
         best = ImageEllipse.make((params[0][k], params[1][k]), (params[2][k], params[3][k]),
@@ -299,6 +325,12 @@ def _band_edges(outer, inner):
 
 def choose_plane(cands, cavity_aspect=1.0):
     """The plane's outline and the rim among RANSAC candidates (module docstring, step 3).
+
+    Arguments:
+        cands: list of (``ImageEllipse``, coverage) (``ransac_candidates``).
+        cavity_aspect: minor / major axis of the cavity's footprint (1 for a circle): it
+            sets the rim's tilt, and with it how far the plane's outline may lie off the
+            rim's centre.
 
     Returns:
         (plane, rim) ``ImageEllipse``s, the same one when no smaller candidate fits (a
@@ -389,9 +421,12 @@ def inner_band_edge(lum, rim, smallest=0.85, largest=0.985, n=360):
 
     Arguments:
         lum: (H, W) float32 luminance. rim: the rim's ``ImageEllipse`` in its pixels.
+        smallest, largest: the range of scales scanned, fractions of the rim's size.
+        n: directions sampled.
 
     Returns:
-        ``ImageEllipse`` (to pixel accuracy; ``refine`` it) or None.
+        ``ImageEllipse`` (to pixel accuracy; ``refine`` it), or None where no scale has
+        an edge (no error).
     """
     a = rim.axes[0]
     scales = np.arange(smallest, largest, 0.5 / a)
@@ -418,9 +453,10 @@ def bright_arc(lum, ell, n=360, ratio=1.2):
 
     Arguments:
         lum: (H, W) float32 luminance. ell: ``ImageEllipse`` in its pixels.
+        n: normals sampled. ratio: how much brighter the middle must be than both sides.
 
     Returns:
-        bool.
+        bool. Nothing is raised.
     """
     h = max(4.0, 0.04 * ell.axes[0])
     p, nrm = ell.points(n)
@@ -434,25 +470,30 @@ def seam_below_rim(lum, rim, smallest=0.5, largest=0.99, max_shift=0.3, n=180):
     """The plane's outline as a thin dark seam: the rim's shape scaled and moved along its
     minor axis, or None where no seam shows.
 
-    In a render of a mirror ring the floor meets the wall along a dark line 1-2 px wide
-    rather than a step (the multi-bounce photon-map render); its image is the rim's shape
-    lower down: scaled (farther) and displaced along the rim's minor axis (the tilt).
+    In a multi-bounce render of a mirror ring the floor meets the wall along a dark line
+    1-2 px wide rather than a step; its image is the rim's shape lower down: scaled
+    (farther) and displaced along the rim's minor axis (the tilt).
     The dark-line response is the black top-hat of the luminance (a 7 px closing minus the
     image, over the closing), sampled at ``n`` points of every ellipse of scale
     ``smallest`` .. ``largest`` and shift up to ``max_shift`` a along the minor axis, both in
     1 px steps; the score is the median over the points (a seam round most of the wall
     raises it, a caustic crossing in a few places does not). A seam counts where the best
     score is at least 0.01 and twice the top-hat's 75th percentile inside the rim (its
-    level from noise and texture), and lies inside the scan, not on its border: on the
-    coffee and empty-mug photos, which have no seam, the best fails one or the other.
-    The scan is hundreds of thousands of ellipses on a large image (it grows with the
-    rim's size squared), paid only where ``find_outlines`` calls it.
+    level from noise and texture), and lies inside the scan, not on its border: on photos
+    without a seam the best fails one or the other (tests/test_outline.py). The scan is
+    hundreds of thousands of ellipses on a large image (it grows with the rim's size
+    squared), paid only where ``find_outlines`` calls it.
 
     Arguments:
         lum: (H, W) float32 luminance. rim: the rim's ``ImageEllipse`` in its pixels.
+        smallest, largest: the range of scales scanned, fractions of the rim's size.
+        max_shift: the largest shift along the minor axis, a fraction of the major
+            semi-axis a.
+        n: points sampled on each ellipse.
 
     Returns:
-        ``ImageEllipse`` to a pixel or two (``refine(..., seam=True)`` it) or None.
+        ``ImageEllipse`` to a pixel or two (``refine(..., seam=True)`` it), or None where
+        no seam shows (no error).
     """
     g = cv2.GaussianBlur(np.asarray(lum, np.float32), (0, 0), 0.7)
     close = cv2.morphologyEx(g, cv2.MORPH_CLOSE,
@@ -469,7 +510,8 @@ def seam_below_rim(lum, rim, smallest=0.5, largest=0.99, max_shift=0.3, n=180):
         q = rim.scaled(k).points(n)[0][None] + shifts[:, None, None] * minor
         u, v = q[..., 0], q[..., 1]
         inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
-        vals = hat[np.clip(np.rint(v), 0, H - 1).astype(int), np.clip(np.rint(u), 0, W - 1).astype(int)]
+        vals = hat[np.clip(np.rint(v), 0, H - 1).astype(int),
+                   np.clip(np.rint(u), 0, W - 1).astype(int)]
         score[i] = np.median(np.where(inside, vals, 0), axis=1)
     i, j = np.unravel_index(int(np.argmax(score)), score.shape)
     level = float(np.percentile(hat[rim.mask(hat.shape)], 75))
@@ -485,12 +527,15 @@ def refine(lum, ell, half_px=None, n=720, seam=False):
 
     Arguments:
         lum: (H, W) float32 luminance. ell: the starting ``ImageEllipse``.
-        half_px: half-length of the search along each normal (px).
+        half_px: half-length of the search along each normal (px); None for 1.2% of the
+            major semi-axis, at least 3 px.
+        n: normals sampled.
         seam: the outline is a thin dark line, not a step: the deepest relative dip below
             both sides of the profile 2 px away, instead of the strongest gradient.
 
     Returns:
-        The refined ``ImageEllipse`` (``ell`` itself when too few normals give an edge).
+        The refined ``ImageEllipse``; the last good fit (``ell`` itself at first) when
+        too few normals give an edge, rather than an error.
     """
     half = half_px or max(3.0, 0.012 * ell.axes[0])
     # linear light: the blurred step's steepest point is the edge itself (a compressed
@@ -540,7 +585,13 @@ def refine(lum, ell, half_px=None, n=720, seam=False):
 
 
 def find_outline(lum, cavity_aspect=1.0, rng=None, rounds=8):
-    """Find the caustic plane's outline in a luminance image (``find_outlines``' first)."""
+    """Find the caustic plane's outline in a luminance image (``find_outlines``' first).
+
+    Arguments and failure as in ``find_outlines``.
+
+    Returns:
+        The plane's outline, an ``ImageEllipse`` in pixels of ``lum`` (subpixel).
+    """
     return find_outlines(lum, cavity_aspect, rng, rounds)[0]
 
 
@@ -550,9 +601,10 @@ def find_outlines(lum, cavity_aspect=1.0, rng=None, rounds=8):
     Arguments:
         lum: (H, W) float32 linear luminance.
         cavity_aspect: minor / major axis of the cavity's footprint (1 for a circle).
+        rng: a ``numpy.random.Generator`` for the RANSAC search; None for a seeded one.
         rounds: RANSAC rounds (candidate ellipses). On a real photo the rim, its outer
-            edge, the table and shadows come first; the plane's outline may be the 6th
-            (the coffee photo's liquid surface), so 5 rounds are too few.
+            edge, the table and shadows may all come before the plane's outline, so
+            ``ransac_candidates``' 5 rounds are too few.
 
     Returns:
         (plane, rim): ``ImageEllipse``s in pixels of ``lum``; the plane's outline refined
@@ -574,7 +626,7 @@ def find_outlines(lum, cavity_aspect=1.0, rng=None, rounds=8):
     if pick is not None and pick is rim:
         pick = inner_band_edge(small, rim) or rim
     if pick is None:
-        raise RunError(NO_OUTLINE.format("no ellipse has edges along 30% of its length"))
+        raise OutlineNotFound(NO_OUTLINE.format("no ellipse has edges along 30% of its length"))
     if f < 1:
         full = lambda e: ImageEllipse.make(  # noqa: E731
             ((e.center[0] + 0.5) / f - 0.5, (e.center[1] + 0.5) / f - 0.5),
@@ -586,7 +638,7 @@ def find_outlines(lum, cavity_aspect=1.0, rng=None, rounds=8):
         # vanishes in the reduced copy)
         pick = seam_below_rim(lum, rim)
         if pick is None:
-            raise RunError(NO_OUTLINE.format("the candidate inside the rim is a "
+            raise OutlineNotFound(NO_OUTLINE.format("the candidate inside the rim is a "
                                              "caustic's bright arc"))
     plane = refine(lum, refine(lum, pick, half_px=max(3.0, 2.5 / f), seam=seam), seam=seam)
     return plane, (None if rim == pick else rim)
@@ -598,21 +650,22 @@ def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3):
     down a straight wall, at the depth whose image the edges support best.
 
     The floor's edge is half hidden behind the near wall and faint where the rim's
-    shadow falls, so it is often not among the RANSAC candidates (the 32-degree oblique
-    render: the rim's inner edge was picked at 6e6 rays, a smaller wrong ellipse at 3e7).
-    The top circle's pose (``circle_poses``: two solutions) leaves one unknown, the depth;
-    on that render the edge coverage over depth peaks at the wall's height (40 mm: 0.49,
-    elsewhere below 0.2), and the predicted outline lies within a pixel of the truth.
+    shadow falls, so it is often not among the RANSAC candidates (the rim's inner edge or
+    a smaller wrong ellipse is picked instead). The top circle's pose (``circle_poses``:
+    two solutions) leaves one unknown, the depth; the edge coverage over depth peaks
+    clearly at the wall's height (tests/test_plane_map.py checks the predicted floor).
 
     Arguments:
         lum: (H, W) float32 luminance (undistorted). rim: the rim's ``ImageEllipse``.
         wall: a ``Circle`` (its radius). K: (3, 3) intrinsics.
         depths: depths to try (length units; default 0.1 R to 3 R).
+        tol: inlier distance of the edge points, px.
         min_coverage: the least edge coverage (``_batch_score``) to accept.
 
     Returns:
         (floor, top): ``ImageEllipse``s, the floor's outline refined to subpixel accuracy
-        and the rim band's inner edge; (None, None) where no depth has the coverage.
+        and the rim band's inner edge; (None, None) where the band's inner edge is not
+        found or no depth has the coverage (no error).
     """
     R = float(wall.mean_radius())
     top = inner_band_edge(lum, rim)
@@ -621,14 +674,13 @@ def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3):
     top = refine(lum, top)
     depths = np.linspace(0.1 * R, 3 * R, 146) if depths is None else np.asarray(depths, float)
     pts, grad, _ = _edges(lum)
-    _DENSITY[0] = 1.0  # every edge point is scored (no subsample)
     best = (0.0, None)
     for up, centre in circle_poses(top, np.asarray(K, float), R):
         ells = [circle_image(K, centre - h * up, up, R) for h in depths]
         params = [np.array(v, float) for v in zip(*[
             (e.center[0], e.center[1], e.axes[0], e.axes[1], math.radians(e.angle_deg))
             for e in ells])]
-        score = _batch_score(params, pts, grad, tol)
+        score = _batch_score(params, pts, grad, tol, 1.0)  # every edge point (no subsample)
         i = int(np.argmax(score))
         if score[i] > best[0]:
             best = (float(score[i]), ells[i])

@@ -1,6 +1,7 @@
 """Subpixel caustic ridges: multi-scale Hessian, Steger points, hysteresis, links, bias fix.
 
-Pipeline (``extract_ridges``), on a linear-luminance float32 image:
+Pipeline (``extract_ridges``, its settings in ``RidgeOptions``), on a linear-luminance
+float32 image:
 
 1. Multi-scale Hessian. At scales s (px) the image is blurred with a Gaussian and its
    Hessian eigenvalues computed; a bright ridge has a strongly negative eigenvalue across
@@ -26,11 +27,11 @@ Pipeline (``extract_ridges``), on a linear-luminance float32 image:
    ridge pixels, and (c) polylines shorter than ``min_length`` px are dropped. On clean
    renders (a) does nothing and (b), (c) remove short streaks only.
 4. Bias correction. A fold caustic's profile is one-sided: I ~ 1/sqrt(d) on its lit side,
-   dark on the other; blurred by a PSF of width sigma it peaks 0.765 sigma on the lit side
-   of the true caustic. For every point the profile along the normal is sampled from the
-   image and fitted by B0 + B1 tau + A g((tau - x0) / sigma) with
-   g(t) = exp(-t^2 / 4) D_{-1/2}(-t) (the 1/sqrt profile blurred by a unit Gaussian; D the
-   parabolic cylinder function), on both sides, keeping the better side: that is the lit
+   dark on the other; blurred by a PSF of width sigma it peaks ``PEAK_OFFSET`` (0.765)
+   sigma on the lit side of the true caustic (``caustic_fit.photo.profile``). For every
+   point the profile along the normal is sampled from the image and fitted by
+   B0 + B1 tau + A g((tau - x0) / sigma) with g = ``caustic_profile`` (the 1/sqrt profile
+   blurred by a unit Gaussian), on both sides, keeping the better side: that is the lit
    side, where the blurred profile stays bright beyond the maximum. sigma is fitted per
    point and replaced by the median along each polyline (a stable width), then x0 is
    refitted per point with that sigma. The fits look for the maximum where a fold puts
@@ -51,53 +52,78 @@ side. Failure: bad arguments raise ``InputError``; finding nothing is not an err
 """
 
 import dataclasses
+from typing import NamedTuple
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from caustic_fit.errors import InputError
+from caustic_fit.photo.profile import PEAK_OFFSET, caustic_profile
 
-PEAK_OFFSET = 0.765  # argmax of g, in units of sigma: the bias of an uncorrected ridge point
+__all__ = ["JOIN_GAP", "MAX_POSITION_SIGMA", "MIN_LENGTH", "REL_HIGH", "REL_LOW",
+           "REL_PERCENTILE", "SCALES", "RidgeOptions", "Ridges", "estimate_noise",
+           "extract_ridges", "wall_band_px"]
+
 SCALES = (1.0, 1.6, 2.5)  # px; Hessian scales (PSF widths ~0.8-2 px and somewhat beyond)
 _STRIP = 32  # image rows per block of the scale-space pass
 _CHUNK = 64  # points per block of the profile fits (BLAS stays single-threaded)
-REL_LOW, REL_HIGH, REL_PERCENTILE = 0.02, 0.1, 99.0  # relative threshold floors (extract_ridges)
+REL_LOW, REL_HIGH, REL_PERCENTILE = 0.02, 0.1, 99.0  # relative threshold floors (RidgeOptions)
 _WHITE_MEDIAN = 1.0  # median Hessian SNR (best scale) of pure white noise
 MIN_LENGTH = 15.0  # px: shortest polyline kept
 JOIN_GAP = 4.0  # px: polyline ends this close (and facing) are joined; longer jumps split
-MAX_POSITION_SIGMA = 0.4  # px: the least precise point kept (extract_ridges)
+MAX_POSITION_SIGMA = 0.4  # px: the least precise point kept (RidgeOptions)
 # the spread of ridge points about the true caustic over the standard error of the profile
-# fit computed as in _fit_profiles: 1.3-3, about 2, on the renders of tests/test_ridges.py
+# fit computed as in _position_error: 1.3-3, about 2, on the renders of tests/test_ridges.py
 _POSITION_GAIN = 2.0
 _NOISE_GAIN = 0.244  # std of s^1.5 * d2/dx2 (Gaussian s) of unit white noise, times s^1.5
 
 
-def _profile_table():
-    from scipy.special import pbdv
+@dataclasses.dataclass(frozen=True)
+class RidgeOptions:
+    """The thresholds and switches of ``extract_ridges`` (the steps: module docstring).
 
-    t = np.linspace(-8.0, 40.0, 9601)
-    g = np.exp(-t * t / 4) * pbdv(-0.5, -t)[0]
-    return t, (g / g.max()).astype(np.float64)
+    Attributes:
+        scales: Hessian scales, px, increasing (all > 0, at least one).
+        low, high: hysteresis thresholds on the Hessian signal-to-noise ratio.
+        blob_ratio: reject points where lambda_max / lambda_min exceeds it (glints).
+        min_points: shortest polyline kept, in points (about px).
+        symmetric_ratio: reject a point whose one-sided fold fit leaves more than this
+            times the residual of a symmetric Gaussian bump (not a fold caustic).
+        rel_low, rel_high: relative floors on ``low`` and ``high``, as fractions of the
+            ``rel_percentile`` percentile P of the signal-to-noise ratio over the ridge
+            pixels (after the Steger test): the thresholds used are max(low, rel_low * P)
+            and max(high, rel_high * P). The noise estimate comes from a second
+            difference, which JPEG/WebP compression flattens, so on real photos the
+            absolute thresholds alone come out far too low; the floors scale with the
+            brightest ridges. 0 disables them.
+        rel_percentile: the percentile P is taken at (0-100).
+        min_length: shortest polyline kept, in px of arc length along its points (texture
+            and compression noise leave many short ridges; caustics are long curves).
+        adapt_noise: raise the noise level (never lower it) by the median SNR over the
+            mask divided by that of white noise (about 1): JPEG texture and compression
+            leave a second difference that underestimates the noise of the Hessian
+            response.
+        max_position_sigma: reject a point whose position along the normal is uncertain
+            by more than this (px, one standard error from its profile fit): faint
+            stretches (a far bounce under a wide PSF) give scattered points that add
+            little to a fit but noise to the ridge.
 
+    Values are checked by ``extract_ridges`` (``InputError`` for bad scales).
+    """
 
-_T, _G = _profile_table()
-_DG = _G[1:] - _G[:-1]
-
-
-def caustic_profile(t):
-    """The unit-sigma blurred fold profile g(t) (peak 1 at t = 0.765), for any array t."""
-    # a uniform table: index arithmetic is several times faster than np.interp; in place,
-    # as the fits call it on large arrays
-    x = np.array(t, np.float64)
-    np.clip(x, _T[0], _T[-1], out=x)
-    x -= _T[0]
-    x *= (len(_T) - 1) / (_T[-1] - _T[0])
-    i = x.astype(np.int32)
-    np.minimum(i, len(_T) - 2, out=i)
-    x -= i
-    x *= _DG.take(i)
-    x += _G.take(i)
-    return x[()]
+    scales: tuple = SCALES
+    low: float = 4.0
+    high: float = 8.0
+    blob_ratio: float = 0.5
+    min_points: int = 6
+    symmetric_ratio: float = 1.2
+    rel_low: float = REL_LOW
+    rel_high: float = REL_HIGH
+    rel_percentile: float = REL_PERCENTILE
+    min_length: float = MIN_LENGTH
+    adapt_noise: bool = True
+    max_position_sigma: float = MAX_POSITION_SIGMA
 
 
 @dataclasses.dataclass
@@ -130,8 +156,17 @@ def estimate_noise(image, mask=None):
     """Noise std of an image from the MAD of its second difference (robust to structure).
 
     For white noise of std n, I[x-1] - 2 I[x] + I[x+1] has std n sqrt(6). Where more
-    than 400 000 pixels count, every k-th of them (row-major order) is used: as good, and
-    much faster on a 12 MP photo.
+    than 400 000 pixels count, every k-th of them (row-major order) is used: as good as
+    all of them, and much faster on a large photo.
+
+    Arguments:
+        image: (H, W) array of linear luminance.
+        mask: (H, W) bool, the pixels that count (through their horizontal second
+            difference: never the first and last columns); None for all.
+
+    Returns:
+        float, the noise std in the image's units; 0.0 where no pixel counts (an empty
+        mask, an image less than 3 px wide). Nothing is raised for arrays of these shapes.
     """
     image = np.asarray(image)
     inner = None if mask is None else np.asarray(mask, bool)[:, 1:-1]
@@ -310,8 +345,6 @@ def _join(p, lab, gap=None):
     E = np.concatenate([p[start], p[end - 1]])  # head of line k: end k, its tail: end L + k
     D = np.concatenate([p[start] - p[start + back], p[end - 1] - p[end - 1 - back]])
     D /= np.maximum(np.linalg.norm(D, axis=1), 1e-12)[:, None]
-    from scipy.spatial import cKDTree
-
     pairs = cKDTree(E).query_pairs(gap, output_type="ndarray")
     partner = np.full(2 * L, -1)
     if len(pairs):
@@ -382,161 +415,6 @@ def _steger_lead(scale, sigma):
     return PEAK_OFFSET * (np.sqrt(scale * scale + sigma * sigma) - sigma)
 
 
-def _fit_profiles(image, p, n, scale, line, correct_bias, symmetric_ratio, noise,
-                  max_position_sigma=np.inf, min_points=1):
-    """Lit side, sigma and caustic position along the normal (module docstring, step 4).
-
-    Arguments:
-        image: (H, W) float32 luminance the points were found in.
-        p: (N, 2) Steger points (u, v), px. n: (N, 2) their unit normals.
-        scale: (N,) the Hessian scale that found each point, px (a few distinct values). It
-            sets the profile window (half-width 1.5 + 2.5 scale, 3-9 px) and where the
-            fits look for the maximum: a fold's Steger point leads the image's maximum by
-            ``_steger_lead`` (up to 1.9 px at scale 2.5), so the shift grids are centred
-            there, per side and sigma.
-        line: (N,) int, the polyline of each point (0 ... L - 1).
-        correct_bias, symmetric_ratio: as in ``extract_ridges``.
-        noise: the image's noise std.
-        max_position_sigma: as in ``extract_ridges``.
-        min_points: points of polylines left with fewer good fits are not refitted (they
-            come back not ok: the polyline is dropped in any case).
-
-    Returns:
-        (position (N, 2), normal to the lit side (N, 2), sigma (N,), ok (N,) bool).
-    """
-    N = len(p)
-    width = np.clip(1.5 + 2.5 * scale, 3.0, 9.0)
-    grid = np.linspace(-1.0, 1.0, 33)
-    sig_grid = np.geomspace(0.35, 4.0, 12)  # px
-    shifts = np.linspace(-0.8, 0.8, 9)  # px: where the maximum may sit around its expected place
-    S, D = (z.ravel() for z in np.meshgrid(sig_grid, shifts, indexing="ij"))
-    Wg, Dg = (z.ravel() for z in np.meshgrid(np.geomspace(0.5, 4.0, 7), shifts, indexing="ij"))
-    col = np.empty((2, N, len(sig_grid)))  # per side: rss over sigma at the best shift
-    rss_min = np.empty((2, N))
-    rss_g = np.empty(N)
-    yp_all, yy_all, bases = np.empty((N, len(grid))), np.empty(N), {}
-    # the candidate shapes depend on a point only through its scale (window and lead),
-    # one of a few: per scale all points share them and the fits are matrix products.
-    # Blocks of points keep the (points, candidates) arrays small: large temporaries cost
-    # more in fresh memory than in arithmetic on this machine
-    order = np.argsort(scale, kind="stable")
-    for sc in np.unique(scale):
-        group = order[np.searchsorted(scale[order], sc, "left"):
-                      np.searchsorted(scale[order], sc, "right")]
-        w = width[group[0]]
-        tw = grid * w
-        bases[w] = basis = _background_basis(tw)
-        lead = _steger_lead(sc, S)
-        # the maximum at D - side * lead from the Steger point, the caustic PEAK_OFFSET * S
-        # beyond it toward the dark side
-        shapes = [caustic_profile(side * (tw[None, :] - (D - side * (lead + PEAK_OFFSET * S))
-                                          [:, None]) / S[:, None]) for side in (1.0, -1.0)]
-        u = (tw[None, :] - Dg[:, None]) / Wg[:, None]
-        gauss = np.exp(-0.5 * u * u)
-        for i in range(0, len(group), _CHUNK):
-            sel = group[i:i + _CHUNK]
-            q = (p[sel, None, :] + tw[None, :, None] * n[sel, None, :]).astype(np.float32)
-            prof = cv2.remap(image, q[..., 0], q[..., 1], cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_REFLECT).astype(np.float64)
-            yp_all[sel] = yp = prof - (prof @ basis.T) @ basis
-            yy_all[sel] = yy = np.einsum("nt,nt->n", yp, yp)
-            rows = np.arange(len(sel))
-            for k, h in enumerate(shapes):
-                rss, A = _fit_shapes(yp, yy, h, basis)
-                rss = np.where(A > 0, rss, np.inf).reshape(len(sel), len(sig_grid), len(shifts))
-                ks, kd = np.unravel_index(np.argmin(rss.reshape(len(sel), -1), axis=1),
-                                          rss.shape[1:])  # a caustic is bright: A > 0
-                rss_min[k, sel] = rss[rows, ks, kd]
-                col[k, sel] = rss[rows, :, kd]
-            rss, A = _fit_shapes(yp, yy, gauss, basis)
-            rss_g[sel] = np.where(A > 0, rss, np.inf).min(axis=1)
-    best = None
-    for k, side in enumerate((1.0, -1.0)):
-        # refine sigma by a parabola in log sigma through the best shift's column
-        c = col[k]
-        c = np.where(np.isfinite(c), c, np.nanmax(np.where(np.isfinite(c), c, 0)) + 1)
-        cand = [rss_min[k], np.full(N, side), np.exp(_parabola_min(c, np.log(sig_grid)))]
-        if best is None:
-            best = cand
-        else:
-            better = cand[0] < best[0]
-            best = [np.where(better, a, b) for a, b in zip(cand, best)]
-    rss0, side, sigma = best
-    ok = np.isfinite(rss0)
-    # a fold is one-sided: where a symmetric bump fits clearly better (the streak beyond a
-    # cusp, a glint's flank, a thin bright line that is no caustic) the point is rejected
-    ok &= rss0 <= symmetric_ratio * rss_g
-    # one width per polyline: the median is stable where single fits are noisy
-    sig_line = sigma.copy()
-    L = int(line.max()) + 1 if N else 0
-    ids = np.flatnonzero(ok)
-    srt = np.lexsort((sigma[ids], line[ids]))
-    vals = sigma[ids][srt]
-    count = np.bincount(line[ids], minlength=L)
-    start = np.cumsum(count) - count
-    has = count > 0
-    med = np.zeros(L)
-    lo, hi = start + (count - 1) // 2, start + count // 2
-    med[has] = (vals[lo[has]] + vals[hi[has]]) / 2
-    sig_line[has[line]] = med[line[has[line]]]
-    ok &= count[line] >= min_points
-    # refit x0 with sigma fixed, on a fine grid around the maximum's expected place, then a
-    # parabola; only where the point is still kept (the others are dropped whatever their fit)
-    fine = np.linspace(-1.2, 1.2, 25)
-    centre = -side * _steger_lead(scale, sig_line)
-    idx = np.flatnonzero(ok)
-    rss_p = np.zeros((N, len(fine)))
-    A_p = np.zeros((N, len(fine)))
-    # the shapes depend on (scale, side, sigma): one set per polyline, side and scale,
-    # shared by many points, unless the lines are short (then per-point shapes are cheaper)
-    scales, scode = np.unique(scale, return_inverse=True)
-    key = (line[idx] * len(scales) + scode.ravel()[idx]) * 2 + (side[idx] > 0)
-    groups, first, inv = np.unique(key, return_index=True, return_inverse=True)
-    if len(groups) <= len(idx) // 8:
-        srt = np.argsort(inv.ravel(), kind="stable")
-        bounds = np.searchsorted(inv.ravel()[srt], np.arange(len(groups) + 1))
-        for j, a, b in zip(idx[first], bounds[:-1], bounds[1:]):
-            sel = idx[srt[a:b]]
-            w, sd, sg = width[j], side[j], sig_line[j]
-            h = caustic_profile(sd * (grid[None, :] * w - (centre[j] + fine)[:, None]) / sg
-                                + PEAK_OFFSET)
-            rss_p[sel], A_p[sel] = _fit_shapes(yp_all[sel], yy_all[sel], h, bases[w])
-    else:
-        for w, basis in bases.items():
-            sw = idx[width[idx] == w]
-            for i in range(0, len(sw), _CHUNK):
-                sel = sw[i:i + _CHUNK]
-                u = grid[None, None, :] * w - (centre[sel, None, None] + fine[None, :, None])
-                u *= side[sel, None, None]
-                u /= sig_line[sel, None, None]
-                u += PEAK_OFFSET
-                rss_p[sel], A_p[sel] = _fit_shapes(yp_all[sel], yy_all[sel],
-                                                   caustic_profile(u), basis)
-    rss_p = np.where(A_p > 0, rss_p, np.inf)
-    k = np.argmin(rss_p, axis=1)
-    # a minimum at the end of the grid (or none) is not a caustic profile
-    fin = np.isfinite(rss_p)
-    ok &= fin[np.arange(N), k] & (k > 0) & (k < len(fine) - 1)
-    # shifts where the fit needs a negative amplitude count as the row's worst, not as 0
-    # (the parabola must not run to them)
-    rss_p = np.where(fin, rss_p, np.max(np.where(fin, rss_p, 0.0), axis=1, keepdims=True))
-    x_best = -side * PEAK_OFFSET * sig_line + centre + _parabola_min(rss_p, fine)
-    # the position's standard error from the rss curvature at the minimum: sigma_n^2 / a
-    # for rss = a (x - x0)^2 + ..., on the profile's ~16 / width samples per px (their
-    # noise is shared by neighbouring samples: roughly one independent sample per px), times
-    # _POSITION_GAIN
-    k = np.clip(np.argmin(rss_p, axis=1), 1, len(fine) - 2)
-    rows = np.arange(N)
-    curv = (rss_p[rows, k - 1] - 2 * rss_p[rows, k] + rss_p[rows, k + 1]) / (
-        2 * (fine[1] - fine[0]) ** 2)
-    ok &= _POSITION_GAIN * noise / np.sqrt(np.maximum(curv * 16 / width, 1e-300)) \
-        <= max_position_sigma
-    if not correct_bias:
-        x_best = x_best + side * PEAK_OFFSET * sig_line  # the fitted profile's maximum
-    pos = p + x_best[:, None] * n
-    return pos, n * side[:, None], sig_line, ok
-
-
 def _background_basis(tau):
     """Orthonormal basis (2, T) of the linear background B0 + B1 tau on a grid tau (T,)."""
     t = tau - tau.mean()
@@ -564,49 +442,270 @@ def _fit_shapes(yp, yy, h, basis):
     return yy[:, None] - A * hy, A
 
 
-def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_ratio=0.5,
-                   min_points=6, correct_bias=True, noise=None, symmetric_ratio=1.2,
-                   rel_low=REL_LOW, rel_high=REL_HIGH, rel_percentile=REL_PERCENTILE,
-                   min_length=MIN_LENGTH, adapt_noise=True,
-                   max_position_sigma=MAX_POSITION_SIGMA):
-    """Find the caustic ridges of a linear-luminance image (see the module docstring).
+class _Profiles(NamedTuple):
+    """Image profiles along the points' normals, less their linear background.
+
+    grid: (T,) sample positions across the window, in units of its half-width.
+    width: (N,) each point's window half-width, px.
+    bases: {half-width: (2, T) orthonormal background basis (``_background_basis``)}.
+    yp: (N, T) the profiles less their background. yy: (N,) their squared norms.
+    """
+
+    grid: np.ndarray
+    width: np.ndarray
+    bases: dict
+    yp: np.ndarray
+    yy: np.ndarray
+
+
+def _fold_shapes(tw, scale, S, D):
+    """The candidate fold profiles of a point found at Hessian scale ``scale``.
 
     Arguments:
-        image: (H, W) float32 linear luminance (``imageio``).
-        mask: (H, W) bool, where ridges may lie (inside the outline, less the wall band);
-            None for the whole image.
-        scales: Hessian scales, px, increasing.
-        low, high: hysteresis thresholds on the Hessian signal-to-noise ratio.
-        rel_low, rel_high: relative floors on those thresholds, as fractions of the
-            ``rel_percentile`` percentile of the signal-to-noise ratio over the ridge pixels
-            (after the Steger test): the thresholds used are max(low, rel_low * P) and
-            max(high, rel_high * P). The noise estimate comes from a second difference,
-            which JPEG/WebP compression flattens, so on real photos the absolute thresholds
-            alone come out far too low; the floors scale with the brightest ridges. 0
-            disables them.
-        rel_percentile: the percentile P is taken at (0-100).
-        adapt_noise: raise the noise level (never lower it) by the median SNR over the mask
-            divided by that of white noise (about 1): JPEG texture and compression leave a
-            second difference that underestimates the noise of the Hessian response.
-        blob_ratio: reject points where lambda_max / lambda_min exceeds it (glints).
-        min_points: shortest polyline kept, in points (about px).
-        min_length: shortest polyline kept, in px of arc length along its points (texture
-            and compression noise leave many short ridges; caustics are long curves).
-        correct_bias: move each point from the profile's maximum to the fitted caustic.
-        noise: the image's noise std; measured from the image when None.
-        symmetric_ratio: reject a point whose one-sided fold fit leaves more than this
-            times the residual of a symmetric Gaussian bump (not a fold caustic).
-        max_position_sigma: reject a point whose position along the normal is uncertain
-            by more than this (px, one standard error from its profile fit): faint stretches
-            (a far bounce under a wide PSF) give points scattered by 0.5-1 px that add
-            little to a fit but noise to the ridge.
+        tw: (T,) sample positions along the normal, px. S, D: (K,) the candidates' sigma
+            and the shift (px) of their maximum from its expected place.
 
     Returns:
-        A ``Ridges`` (possibly empty).
-
-    Raises:
-        InputError: an image that is not 2-D, a mask of another shape, bad scales.
+        [(K, T) for the lit side along +normal, (K, T) for the lit side along -normal].
     """
+    lead = _steger_lead(scale, S)
+    # the maximum at D - side * lead from the Steger point, the caustic PEAK_OFFSET * S
+    # beyond it toward the dark side
+    return [caustic_profile(side * (tw[None, :] - (D - side * (lead + PEAK_OFFSET * S))
+                                    [:, None]) / S[:, None]) for side in (1.0, -1.0)]
+
+
+def _sample_profiles(image, p, n, tw, basis):
+    """Profiles of ``image`` at p + tw n (p (M, 2), n (M, 2), tw (T,) px), bilinear, less
+    their linear background: (yp (M, T) float64, yy (M,) their squared norms)."""
+    q = (p[:, None, :] + tw[None, :, None] * n[:, None, :]).astype(np.float32)
+    prof = cv2.remap(image, q[..., 0], q[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REFLECT).astype(np.float64)
+    yp = prof - (prof @ basis.T) @ basis
+    return yp, np.einsum("nt,nt->n", yp, yp)
+
+
+def _best_fold_fit(yp, yy, h, basis, n_sigma):
+    """Fits of profiles by shapes h (n_sigma * n_shift, T), sigma-major: per profile the
+    least rss (M,), and the rss over sigma (M, n_sigma) at that fit's shift. A negative
+    amplitude counts as rss inf (a caustic is bright)."""
+    rss, A = _fit_shapes(yp, yy, h, basis)
+    rss = np.where(A > 0, rss, np.inf).reshape(len(yp), n_sigma, -1)
+    ks, kd = np.unravel_index(np.argmin(rss.reshape(len(yp), -1), axis=1), rss.shape[1:])
+    rows = np.arange(len(yp))
+    return rss[rows, ks, kd], rss[rows, :, kd]
+
+
+def _free_fits(image, p, n, scale, width, sig_grid):
+    """Sample each point's profile and fit it, sigma and shift free, with a fold lit on
+    either side and with a symmetric Gaussian bump (module docstring, step 4).
+
+    Arguments:
+        image: (H, W) float32 luminance. p, n: (N, 2) Steger points and unit normals.
+        scale: (N,) Hessian scale of each point, px. width: (N,) its window half-width, px.
+        sig_grid: (S,) the sigmas tried, px.
+
+    Returns:
+        (profiles, a ``_Profiles``; col (2, N, S), per side (+1, -1) the rss over sigma at
+        the best fit's shift; rss_min (2, N), per side the best rss; rss_g (N,), the best
+        rss of a Gaussian bump). A fit with a negative amplitude counts as rss inf.
+    """
+    N = len(p)
+    grid = np.linspace(-1.0, 1.0, 33)
+    shifts = np.linspace(-0.8, 0.8, 9)  # px: where the maximum may sit around its expected place
+    S, D = (z.ravel() for z in np.meshgrid(sig_grid, shifts, indexing="ij"))
+    Wg, Dg = (z.ravel() for z in np.meshgrid(np.geomspace(0.5, 4.0, 7), shifts, indexing="ij"))
+    col = np.empty((2, N, len(sig_grid)))  # per side: rss over sigma at the best shift
+    rss_min = np.empty((2, N))
+    rss_g = np.empty(N)
+    prof = _Profiles(grid, width, {}, np.empty((N, len(grid))), np.empty(N))
+    # the candidate shapes depend on a point only through its scale (window and lead),
+    # one of a few: per scale all points share them and the fits are matrix products.
+    # Blocks of points keep the (points, candidates) arrays small: large temporaries cost
+    # more in fresh memory than in arithmetic on this machine
+    order = np.argsort(scale, kind="stable")
+    for sc in np.unique(scale):
+        group = order[np.searchsorted(scale[order], sc, "left"):
+                      np.searchsorted(scale[order], sc, "right")]
+        w = width[group[0]]
+        tw = grid * w
+        prof.bases[w] = basis = _background_basis(tw)
+        shapes = _fold_shapes(tw, sc, S, D)
+        u = (tw[None, :] - Dg[:, None]) / Wg[:, None]
+        gauss = np.exp(-0.5 * u * u)
+        for i in range(0, len(group), _CHUNK):
+            sel = group[i:i + _CHUNK]
+            yp, yy = _sample_profiles(image, p[sel], n[sel], tw, basis)
+            prof.yp[sel], prof.yy[sel] = yp, yy
+            for k, h in enumerate(shapes):
+                rss_min[k, sel], col[k, sel] = _best_fold_fit(yp, yy, h, basis, len(sig_grid))
+            rss, A = _fit_shapes(yp, yy, gauss, basis)
+            rss_g[sel] = np.where(A > 0, rss, np.inf).min(axis=1)
+    return prof, col, rss_min, rss_g
+
+
+def _lit_side(col, rss_min, sig_grid):
+    """Per point the better side of the free fits (``_free_fits``), and its sigma refined by
+    a parabola in log sigma through the best shift's column: [rss (N,), side (N,) +1 or -1,
+    sigma (N,) px]."""
+    N = col.shape[1]
+    best = None
+    for k, side in enumerate((1.0, -1.0)):
+        c = col[k]
+        c = np.where(np.isfinite(c), c, np.nanmax(np.where(np.isfinite(c), c, 0)) + 1)
+        cand = [rss_min[k], np.full(N, side), np.exp(_parabola_min(c, np.log(sig_grid)))]
+        if best is None:
+            best = cand
+        else:
+            better = cand[0] < best[0]
+            best = [np.where(better, a, b) for a, b in zip(cand, best)]
+    return best
+
+
+def _polyline_sigma(sigma, line, ok):
+    """One width per polyline, the median of its points' sigma where ``ok`` (stable where
+    single fits are noisy): (sigma (N,), the polyline's median where it has ok points, the
+    point's own elsewhere; count (L,), the ok points of each polyline)."""
+    N = len(sigma)
+    sig_line = sigma.copy()
+    L = int(line.max()) + 1 if N else 0
+    ids = np.flatnonzero(ok)
+    srt = np.lexsort((sigma[ids], line[ids]))
+    vals = sigma[ids][srt]
+    count = np.bincount(line[ids], minlength=L)
+    start = np.cumsum(count) - count
+    has = count > 0
+    med = np.zeros(L)
+    lo, hi = start + (count - 1) // 2, start + count // 2
+    med[has] = (vals[lo[has]] + vals[hi[has]]) / 2
+    sig_line[has[line]] = med[line[has[line]]]
+    return sig_line, count
+
+
+def _shift_fits(prof, idx, scale, line, side, sig_line, centre, fine):
+    """Fits of the points ``idx`` by the fold profile of width ``sig_line`` on their lit
+    side, its maximum at centre + fine (fine (F,) px): (rss (N, F), A (N, F)), 0 in the
+    rows not in ``idx``."""
+    N = len(scale)
+    rss_p = np.zeros((N, len(fine)))
+    A_p = np.zeros((N, len(fine)))
+    # the shapes depend on (scale, side, sigma): one set per polyline, side and scale,
+    # shared by many points, unless the lines are short (then per-point shapes are cheaper)
+    scales, scode = np.unique(scale, return_inverse=True)
+    key = (line[idx] * len(scales) + scode.ravel()[idx]) * 2 + (side[idx] > 0)
+    groups, first, inv = np.unique(key, return_index=True, return_inverse=True)
+    grid, width, yp_all, yy_all = prof.grid, prof.width, prof.yp, prof.yy
+    if len(groups) <= len(idx) // 8:
+        srt = np.argsort(inv.ravel(), kind="stable")
+        bounds = np.searchsorted(inv.ravel()[srt], np.arange(len(groups) + 1))
+        for j, a, b in zip(idx[first], bounds[:-1], bounds[1:]):
+            sel = idx[srt[a:b]]
+            w, sd, sg = width[j], side[j], sig_line[j]
+            h = caustic_profile(sd * (grid[None, :] * w - (centre[j] + fine)[:, None]) / sg
+                                + PEAK_OFFSET)
+            rss_p[sel], A_p[sel] = _fit_shapes(yp_all[sel], yy_all[sel], h, prof.bases[w])
+    else:
+        for w, basis in prof.bases.items():
+            sw = idx[width[idx] == w]
+            for i in range(0, len(sw), _CHUNK):
+                sel = sw[i:i + _CHUNK]
+                u = grid[None, None, :] * w - (centre[sel, None, None] + fine[None, :, None])
+                u *= side[sel, None, None]
+                u /= sig_line[sel, None, None]
+                u += PEAK_OFFSET
+                rss_p[sel], A_p[sel] = _fit_shapes(yp_all[sel], yy_all[sel],
+                                                   caustic_profile(u), basis)
+    return rss_p, A_p
+
+
+def _position_error(rss_p, fine, noise, width):
+    """The standard error (N,) px of the fitted positions, from the rss curvature at the
+    minimum over the shifts ``fine``: sigma_n^2 / a for rss = a (x - x0)^2 + ..., on the
+    profile's ~16 / width samples per px (their noise is shared by neighbouring samples:
+    roughly one independent sample per px), times _POSITION_GAIN."""
+    N = len(rss_p)
+    k = np.clip(np.argmin(rss_p, axis=1), 1, len(fine) - 2)
+    rows = np.arange(N)
+    curv = (rss_p[rows, k - 1] - 2 * rss_p[rows, k] + rss_p[rows, k + 1]) / (
+        2 * (fine[1] - fine[0]) ** 2)
+    return _POSITION_GAIN * noise / np.sqrt(np.maximum(curv * 16 / width, 1e-300))
+
+
+def _fit_profiles(image, p, n, scale, line, noise, options, correct_bias):
+    """Lit side, sigma and caustic position along the normal (module docstring, step 4).
+
+    Arguments:
+        image: (H, W) float32 luminance the points were found in.
+        p: (N, 2) Steger points (u, v), px. n: (N, 2) their unit normals.
+        scale: (N,) the Hessian scale that found each point, px (a few distinct values). It
+            sets the profile window (half-width 1.5 + 2.5 scale, 3-9 px) and where the
+            fits look for the maximum: a fold's Steger point leads the image's maximum by
+            ``_steger_lead`` (up to 1.9 px at scale 2.5), so the shift grids are centred
+            there, per side and sigma.
+        line: (N,) int, the polyline of each point (0 ... L - 1).
+        noise: the image's noise std.
+        options: the ``RidgeOptions`` (symmetric_ratio, max_position_sigma, min_points:
+            points of polylines left with fewer good fits are not refitted; they come
+            back not ok, as the polyline is dropped in any case).
+        correct_bias: as in ``extract_ridges``.
+
+    Returns:
+        (position (N, 2), normal to the lit side (N, 2), sigma (N,), ok (N,) bool).
+    """
+    N = len(p)
+    width = np.clip(1.5 + 2.5 * scale, 3.0, 9.0)
+    sig_grid = np.geomspace(0.35, 4.0, 12)  # px
+    prof, col, rss_min, rss_g = _free_fits(image, p, n, scale, width, sig_grid)
+    rss0, side, sigma = _lit_side(col, rss_min, sig_grid)
+    ok = np.isfinite(rss0)
+    # a fold is one-sided: where a symmetric bump fits clearly better (the streak beyond a
+    # cusp, a glint's flank, a thin bright line that is no caustic) the point is rejected
+    ok &= rss0 <= options.symmetric_ratio * rss_g
+    sig_line, count = _polyline_sigma(sigma, line, ok)
+    ok &= count[line] >= options.min_points
+    # refit x0 with sigma fixed, on a fine grid around the maximum's expected place, then a
+    # parabola; only where the point is still kept (the others are dropped whatever their fit)
+    fine = np.linspace(-1.2, 1.2, 25)
+    centre = -side * _steger_lead(scale, sig_line)
+    rss_p, A_p = _shift_fits(prof, np.flatnonzero(ok), scale, line, side, sig_line, centre,
+                             fine)
+    rss_p = np.where(A_p > 0, rss_p, np.inf)
+    k = np.argmin(rss_p, axis=1)
+    # a minimum at the end of the grid (or none) is not a caustic profile
+    fin = np.isfinite(rss_p)
+    ok &= fin[np.arange(N), k] & (k > 0) & (k < len(fine) - 1)
+    # shifts where the fit needs a negative amplitude count as the row's worst, not as 0
+    # (the parabola must not run to them)
+    rss_p = np.where(fin, rss_p, np.max(np.where(fin, rss_p, 0.0), axis=1, keepdims=True))
+    x_best = -side * PEAK_OFFSET * sig_line + centre + _parabola_min(rss_p, fine)
+    ok &= _position_error(rss_p, fine, noise, width) <= options.max_position_sigma
+    if not correct_bias:
+        x_best = x_best + side * PEAK_OFFSET * sig_line  # the fitted profile's maximum
+    pos = p + x_best[:, None] * n
+    return pos, n * side[:, None], sig_line, ok
+
+
+class _Pixels(NamedTuple):
+    """Ridge pixels of the region worked on, (M,) each: row r and column c (intp), unit
+    normal v (M, 2), offset t of the maximum along v (px), index sc of the Hessian scale
+    taken, and the signal-to-noise ratio snr at that scale."""
+
+    r: np.ndarray
+    c: np.ndarray
+    v: np.ndarray
+    t: np.ndarray
+    sc: np.ndarray
+    snr: np.ndarray
+
+    def take(self, idx):
+        """The pixels ``idx`` (a bool mask or indices), in its order."""
+        return _Pixels(*(a[idx] for a in self))
+
+
+def _checked_input(image, mask, scales):
+    """The image as contiguous float32, the mask as bool (or None), the scales as a tuple
+    of floats; ``InputError`` for an image that is not 2-D, a mask of another shape, or
+    scales that are not all positive (or none)."""
     img = np.ascontiguousarray(image, dtype=np.float32)
     if img.ndim != 2:
         raise InputError(f"ridges: expected a 2-D luminance image, got shape {img.shape}")
@@ -617,42 +716,69 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
     scales = tuple(float(s) for s in scales)
     if not scales or min(scales) <= 0:
         raise InputError(f"ridges: scales must be positive, got {scales}")
-    empty = Ridges(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), [],
-                   0.0)
-    # work on the bounding box of the mask (plus a margin for the filters)
-    H, W = img.shape
-    if mask is not None:
-        rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
-        if len(rows) == 0:
-            return empty
-        m = int(4 * max(scales)) + 10
-        r0, r1 = max(rows[0] - m, 0), min(rows[-1] + m + 1, H)
-        c0, c1 = max(cols[0] - m, 0), min(cols[-1] + m + 1, W)
-    else:
-        r0, r1, c0, c1 = 0, H, 0, W
-    roi = img[r0:r1, c0:c1]
-    roi_mask = mask[r0:r1, c0:c1] if mask is not None else np.ones(roi.shape, bool)
+    return img, mask, scales
+
+
+def _empty_ridges():
+    """No ridge points."""
+    return Ridges(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0),
+                  [], 0.0)
+
+
+def _work_box(shape, mask, scales):
+    """The region worked on, (r0, r1, c0, c1): the bounding box of the mask plus a margin
+    for the filters, the whole image without a mask; None for an empty mask."""
+    H, W = shape
+    if mask is None:
+        return 0, H, 0, W
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    if len(rows) == 0:
+        return None
+    m = int(4 * max(scales)) + 10
+    return (max(rows[0] - m, 0), min(rows[-1] + m + 1, H),
+            max(cols[0] - m, 0), min(cols[-1] + m + 1, W))
+
+
+def _scale_space(roi, roi_mask, scales, noise, adapt_noise):
+    """The noise level and the best-scale Hessian SNR (module docstring, steps 1 and 3a).
+
+    Returns:
+        (snr (H, W) float32, the list of ``roi`` blurred at each scale, noise: the given
+        or measured noise std, kept above 1e-6 of the maximum, raised by the median SNR
+        when ``adapt_noise``).
+    """
     if noise is None:
         noise = estimate_noise(roi, roi_mask)
     noise = max(float(noise), 1e-6 * max(float(roi.max()), 1e-12))
-    best_snr, which, blurred, sel = _best_scale(roi, roi_mask, scales, noise)
+    best_snr, _, blurred, sample = _best_scale(roi, roi_mask, scales, noise)
     if adapt_noise:
         # the median SNR over the mask is about 1 for white noise (measured on renders:
         # 0.9-1.0); compression and texture make it several times larger: raise the noise
         # level by that factor (never lower it)
-        factor = max(1.0, float(np.median(sel)) / _WHITE_MEDIAN) if sel.size else 1.0
+        factor = max(1.0, float(np.median(sample)) / _WHITE_MEDIAN) if sample.size else 1.0
         if factor > 1.0:
             best_snr /= np.float32(factor)
             noise *= factor
+    return best_snr, blurred, noise
+
+
+def _candidate_pixels(best_snr, roi_mask, low):
+    """Pixels of the mask, 2 px or more inside the region, whose best-scale SNR exceeds
+    ``low``: (r, c) intp in row-major order, or None."""
     border = 2
     cand = cv2.compare(best_snr, low, cv2.CMP_GT)
     cv2.bitwise_and(cand, roi_mask.view(np.uint8), dst=cand)
     cand[:border], cand[-border:], cand[:, :border], cand[:, -border:] = 0, 0, 0, 0
     rc = cv2.findNonZero(cand)  # (u, v) in row-major order, as np.nonzero
     if rc is None or rc.size == 0:
-        return empty
+        return None
     rc = rc.reshape(-1, 2)
-    r, c = rc[:, 1].astype(np.intp), rc[:, 0].astype(np.intp)
+    return rc[:, 1].astype(np.intp), rc[:, 0].astype(np.intp)
+
+
+def _strongest_ridge_scale(blurred, r, c, scales, blob_ratio, noise):
+    """Steger's test at each candidate pixel and scale (module docstring, step 2): the
+    ``_Pixels`` with each one's strongest scale at which it passes (snr -inf where none)."""
     # each candidate takes the strongest scale at which it is a ridge pixel (Steger test),
     # not simply its strongest scale: where two folds lie a few px apart (a narrow wedge,
     # near a cusp) the coarse scale sees one merged ridge between them and its Steger test
@@ -667,83 +793,155 @@ def extract_ridges(image, mask=None, scales=SCALES, low=4.0, high=8.0, blob_rati
         best[up], sc[up], v[up], t[up] = st[up], i, v_i[up], t_i[up]
     # the SNR at the scale taken (as in _best_scale: s^1.5 times the strength in noise units)
     snr = best * np.asarray(scales)[sc] ** 1.5 / (_NOISE_GAIN * noise)
-    keep = snr > low
+    return _Pixels(r, c, v, t, sc, snr)
+
+
+def _thresholded(px, options):
+    """The pixels above the low threshold and its relative floor: (pixels, the high
+    threshold with its floor), or None where none passes ``options.low``."""
+    keep = px.snr > options.low
     if not keep.any():
-        return empty
-    r, c, v, t, sc, snr = r[keep], c[keep], v[keep], t[keep], sc[keep], snr[keep]
+        return None
+    px = px.take(keep)
     # relative floors on the thresholds (compression flattens the noise estimate)
-    if rel_low > 0 or rel_high > 0:
-        top = float(np.percentile(snr, rel_percentile))
-        low_eff, high_eff = max(low, rel_low * top), max(high, rel_high * top)
-        keep = snr > low_eff
-        r, c, v, t, sc, snr = r[keep], c[keep], v[keep], t[keep], sc[keep], snr[keep]
+    if options.rel_low > 0 or options.rel_high > 0:
+        top = float(np.percentile(px.snr, options.rel_percentile))
+        low_eff = max(options.low, options.rel_low * top)
+        high_eff = max(options.high, options.rel_high * top)
+        px = px.take(px.snr > low_eff)
     else:
-        high_eff = high
-    # hysteresis on the ridge pixels
-    ridge = np.zeros(roi.shape, np.uint8)
-    ridge[r, c] = 1
+        high_eff = options.high
+    return px, high_eff
+
+
+def _hysteresis(px, high, shape):
+    """The pixels in 8-connected components (of the (H, W) region) that reach ``high``."""
+    ridge = np.zeros(shape, np.uint8)
+    ridge[px.r, px.c] = 1
     n_lab, labels = cv2.connectedComponents(ridge, connectivity=8)
     strong = np.zeros(n_lab, bool)
-    strong[labels[r, c][snr > high_eff]] = True
+    strong[labels[px.r, px.c][px.snr > high]] = True
     strong[0] = False
-    keep = strong[labels[r, c]]
-    r, c, v, t, sc, snr = r[keep], c[keep], v[keep], t[keep], sc[keep], snr[keep]
-    if len(r) == 0:
-        return empty
-    ridge[:] = 0
-    ridge[r, c] = 1
+    return px.take(strong[labels[px.r, px.c]])
+
+
+def _polyline_order(px, shape, min_points):
+    """Link the pixels (in row-major order) into polylines and drop those of fewer than
+    ``min_points``: (order (M,), indices into the pixels along each polyline in turn;
+    line (M,), the polyline of each, 0 ... L - 1), or None when none is left."""
+    ridge = np.zeros(shape, np.uint8)
+    ridge[px.r, px.c] = 1
     # (r, c) are in row-major order (np.nonzero, then subsets): their flat ids are sorted
-    flat = r.astype(np.int64) * roi.shape[1] + c
+    flat = px.r.astype(np.int64) * shape[1] + px.c
     link = _link(ridge)
     lens = np.array([len(ids) for ids in link], np.int64)
     long = lens >= min_points
     if not long.any():
-        return empty
+        return None
     # points in polyline order: each polyline is then a run of consecutive indices
     order = np.searchsorted(flat, np.concatenate([ids for ids, k in zip(link, long) if k]))
     lens = lens[long]
-    line = np.repeat(np.arange(len(lens)), lens)
-    r, c, v, t, sc, snr = r[order], c[order], v[order], t[order], sc[order], snr[order]
-    p = np.stack([c + t * v[:, 0], r + t * v[:, 1]], 1).astype(np.float64)
-    scale = np.asarray(scales)[sc]
-    pos, normal, sigma, ok = _fit_profiles(roi, p, v, scale, line, correct_bias,
-                                           symmetric_ratio, noise, max_position_sigma,
-                                           min_points)
-    # drop failed fits; split polylines where dropped points leave a jump, join pieces whose
-    # ends meet; then drop polylines that are too short
+    return order, np.repeat(np.arange(len(lens)), lens)
+
+
+def _split_and_join(pos, line, ok):
+    """Drop the failed fits, split polylines where dropped points leave a jump, join pieces
+    whose ends meet: (sel, indices into pos in the new order; lab, their polylines, runs
+    labelled 0, 1, ...), or None where no fit is ok."""
     sel = np.flatnonzero(ok)
     if len(sel) == 0:
-        return empty
+        return None
     lab = line[sel]
     jump = np.hypot(*np.diff(pos[sel], axis=0).T) > JOIN_GAP
     lab = np.r_[0, np.cumsum((lab[1:] != lab[:-1]) | jump)]
     order, lab = _join(pos[sel], lab)
-    sel = sel[order]
+    return sel[order], lab
+
+
+def _long_polylines(pts, lab, min_points, min_length):
+    """Which polylines (runs of ``lab`` over pts (M, 2), px) have at least ``min_points``
+    points and ``min_length`` px of arc length: (keep (L,) bool, count (L,) points)."""
     n_lines = int(lab[-1]) + 1
     count = np.bincount(lab, minlength=n_lines)
     same = lab[1:] == lab[:-1]
-    seg = np.hypot(*np.diff(pos[sel], axis=0).T)
+    seg = np.hypot(*np.diff(pts, axis=0).T)
     length = np.bincount(lab[1:][same], weights=seg[same], minlength=n_lines)
     start = np.cumsum(count) - count
     near = (count >= min_points) & (np.abs(length - min_length) <= 1e-9 * max(min_length, 1.0))
     for k in np.flatnonzero(near):  # at the threshold: the sum as _arc_length does it
-        length[k] = _arc_length(pos[sel[start[k]:start[k] + count[k]]])
-    keep = (count >= min_points) & (length >= min_length)
+        length[k] = _arc_length(pts[start[k]:start[k] + count[k]])
+    return (count >= min_points) & (length >= min_length), count
+
+
+def extract_ridges(image, mask=None, options=RidgeOptions(), *, correct_bias=True,
+                   noise=None):
+    """Find the caustic ridges of a linear-luminance image (see the module docstring).
+
+    Arguments:
+        image: (H, W) float32 linear luminance (``caustic_fit.photo.image``).
+        mask: (H, W) bool, where ridges may lie (inside the outline, less the wall band);
+            None for the whole image.
+        options: the ``RidgeOptions`` (thresholds, scales, minimum lengths, switches).
+        correct_bias: report each point at the fitted caustic rather than at the
+            profile's maximum.
+        noise: the image's noise std (linear luminance); measured from the image when None.
+
+    Returns:
+        A ``Ridges`` (empty where nothing passes the tests: no error).
+
+    Raises:
+        InputError: an image that is not 2-D, a mask of another shape, bad scales.
+    """
+    img, mask, scales = _checked_input(image, mask, options.scales)
+    box = _work_box(img.shape, mask, scales)
+    if box is None:
+        return _empty_ridges()
+    r0, r1, c0, c1 = box
+    roi = img[r0:r1, c0:c1]
+    roi_mask = mask[r0:r1, c0:c1] if mask is not None else np.ones(roi.shape, bool)
+    best_snr, blurred, noise = _scale_space(roi, roi_mask, scales, noise, options.adapt_noise)
+    cand = _candidate_pixels(best_snr, roi_mask, options.low)
+    if cand is None:
+        return _empty_ridges()
+    px = _strongest_ridge_scale(blurred, *cand, scales, options.blob_ratio, noise)
+    kept = _thresholded(px, options)
+    if kept is None:
+        return _empty_ridges()
+    px = _hysteresis(*kept, roi.shape)
+    if len(px.r) == 0:
+        return _empty_ridges()
+    chains = _polyline_order(px, roi.shape, options.min_points)
+    if chains is None:
+        return _empty_ridges()
+    order, line = chains
+    px = px.take(order)
+    p = np.stack([px.c + px.t * px.v[:, 0], px.r + px.t * px.v[:, 1]], 1).astype(np.float64)
+    scale = np.asarray(scales)[px.sc]
+    pos, normal, sigma, ok = _fit_profiles(roi, p, px.v, scale, line, noise, options,
+                                           correct_bias)
+    joined = _split_and_join(pos, line, ok)
+    if joined is None:
+        return _empty_ridges()
+    sel, lab = joined
+    keep, count = _long_polylines(pos[sel], lab, options.min_points, options.min_length)
     if not keep.any():
-        return empty
+        return _empty_ridges()
     sel = sel[keep[lab]]
     pos = pos[sel] + [c0, r0]
     ends = np.cumsum(count[keep])
     out_lines = [np.arange(a, b) for a, b in zip(ends - count[keep], ends)]
-    return Ridges(pos, normal[sel], snr[sel], sigma[sel], scale[sel], out_lines, float(noise))
-
-
-# ---------------------------------------------------------------------------------------
-# From a photo file to ridges, and the command
-# ---------------------------------------------------------------------------------------
+    return Ridges(pos, normal[sel], px.snr[sel], sigma[sel], scale[sel], out_lines,
+                  float(noise))
 
 
 def wall_band_px(ellipse):
-    """Width of the band along the outline left out (the wall, its reflections): 3% of the
-    minor semi-axis, at least 5 px."""
+    """Width of the band along the outline left out of the ridge mask (the wall, its
+    reflections): 3% of the minor semi-axis, at least 5 px.
+
+    Arguments:
+        ellipse: the plane's outline, an ``ImageEllipse`` in pixels.
+
+    Returns:
+        float, px. Nothing is raised.
+    """
     return max(5.0, 0.03 * ellipse.axes[1])

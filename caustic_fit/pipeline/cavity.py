@@ -61,10 +61,10 @@ def estimate_cavity_photo(lum, wall, settings, family, order, bounces=None, outl
     similarity map (the scale from ``wall``'s mean radius), the outline's own wall
     (``outline_wall``) as the model's wall, and the source fitted at the Cauchy scale
     ``SEARCH_SCALE`` (ranked at it too) where ``fit_cavity`` searches (``needs_search``):
-    with the outline's wall the caustics are
-    deformed everywhere, and at the fit's own scale the source lands in a wrong basin
-    and few points lie on its caustics (fourier-1 was dropped as "no caustic ridges found",
-    394 of 2000 points, under the 20% of fit-cavity's rule). Such a photo's problem gets
+    with the outline's wall the caustics are deformed everywhere, and at the fit's own
+    scale the source lands in a wrong basin with too few points on its caustics for
+    fit-cavity's rule (the photo would be dropped as "no caustic ridges found"). Such a
+    photo's problem gets
     the fit's own scale back for the joint fit; the rule that its points lie on the fitted
     caustics is then the joint fit's (``min_inliers``)."""
     if not needs_search(family, order):

@@ -13,12 +13,17 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Float
 
 from caustic_fit.errors import RunError
-from caustic_fit.fit.reflectivity import estimate_reflectivity
+from caustic_fit.fit.reflectivity import ReflectivityOptions, estimate_reflectivity
 from caustic_fit.fit.source import SourceFit, SourceFitOptions, correlation_factor, fit_source
+from caustic_fit.optics.wall import AbstractWall
+from caustic_fit.photo.calibration import Camera
+from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.ridges import wall_band_px
 from caustic_fit.pipeline.measure import Measurement, measure, px_per_unit
+from caustic_fit.pipeline.settings import Settings
 from caustic_fit.specs import wall_to_dict
 
 __all__ = ["PhotoFit", "data_frame_px", "estimate_photo", "finite_or_null", "fit_options",
@@ -74,8 +79,10 @@ def fit_options(settings, wall):
         rtol=so.rtol, atol=so.atol, max_steps=so.max_steps)
 
 
-def estimate_photo(lum, wall, settings, bounces=None, outline=None, photo="photo",
-                   similarity=False, reflectivity=True, camera=None):
+def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Settings,
+                   bounces: int | None = None, outline: ImageEllipse | None = None,
+                   photo: str = "photo", similarity: bool = False, reflectivity: bool = True,
+                   camera: Camera | None = None) -> PhotoFit:
     """Run estimate-source on one luminance image.
 
     Arguments:
@@ -223,8 +230,8 @@ def reflectivity_doc(lum, m, wall, res, bounces):
     sigma, or null values with the reason."""
     params, problem, pmap = res.params, res.problem, m.plane_map
     to_image = lambda xy: data_frame_px(params, problem, pmap, xy)  # noqa: E731
-    out = estimate_reflectivity(lum, to_image, wall, _source_of(params, wall), bounces,
-                                psf_sigma_px=float(np.median(m.ridges.sigma)),
-                                wall_band_px=wall_band_px(m.outline))
-    return {"value": out["value"], "sigma": out["sigma"], "bounces_used": out["bounces_used"],
-            "reason": out["reason"]}
+    options = ReflectivityOptions(psf_sigma_px=float(np.median(m.ridges.sigma)),
+                                  wall_band_px=wall_band_px(m.outline))
+    out = estimate_reflectivity(lum, to_image, wall, _source_of(params, wall), bounces, options)
+    return {"value": out.value, "sigma": out.sigma, "bounces_used": out.bounces_used,
+            "reason": out.reason}

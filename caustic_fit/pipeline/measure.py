@@ -5,17 +5,21 @@ import dataclasses
 import math
 
 import numpy as np
+from jaxtyping import Float
 
 from caustic_fit.errors import RunError
+from caustic_fit.optics.wall import AbstractWall
+from caustic_fit.photo.calibration import Camera
 from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.outline import find_outlines, floor_below_rim
 from caustic_fit.photo.plane import PlaneMap, footprint_ellipse, plane_homography, plane_map
-from caustic_fit.photo.ridges import Ridges, extract_ridges, wall_band_px
+from caustic_fit.photo.ridges import RidgeOptions, Ridges, extract_ridges, wall_band_px
+from caustic_fit.pipeline.settings import Settings
 
 __all__ = ["Measurement", "measure", "photo_ridges", "px_per_unit", "similarity_map"]
 
 
-def px_per_unit(pmap):
+def px_per_unit(pmap: PlaneMap) -> float:
     """The plane map's mean scale at the cavity frame's origin, px per length unit (for a
     homography the scale changes across the plane: this is the one at the wall's centre)."""
     H = pmap.H
@@ -24,11 +28,11 @@ def px_per_unit(pmap):
     return math.sqrt(abs(np.linalg.det(J)))
 
 
-def similarity_map(ellipse, wall):
+def similarity_map(ellipse: ImageEllipse, wall: AbstractWall) -> PlaneMap:
     """The top-down map with no stretch: the wall's centre onto the outline's, x along +u,
     y along -v, one scale (the outline's mean radius over the wall's).
 
-    The affine map of ``outline.plane_map`` would absorb a wall's own ellipticity into
+    The affine map of ``plane.plane_map`` would absorb a wall's own ellipticity into
     the map; fitting the wall's shape needs the undistorted one.
     """
     a, b = ellipse.axes
@@ -41,19 +45,21 @@ def similarity_map(ellipse, wall):
     return PlaneMap(H, "affine")
 
 
-def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None, **options):
+def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
+                 options=RidgeOptions()):
     """Outline, plane map and ridges of one luminance image.
 
     Arguments:
         lum: (H, W) float32 linear luminance (undistorted if a camera is known).
         wall: the cavity (``caustic_fit.specs.wall_from_spec``).
-        outline: an ``outline.ImageEllipse`` given by hand, or None to find it.
-        camera: a ``camera.Camera`` or None. With it, an oblique view (the rim found
+        outline: an ``ImageEllipse`` given by hand, or None to find it.
+        camera: a ``Camera`` or None. With it, an oblique view (the rim found
             off the plane's outline's centre, or an outline of a circular wall
             that is not round) is mapped by the plane's homography
-            (``outline.plane_homography``); otherwise, and always without a camera, by
+            (``plane.plane_homography``); otherwise, and always without a camera, by
             the affine map of a top-down view.
-        options: keyword options of ``extract_ridges`` (min_length, rel_low, ...).
+        correct_bias: as in ``extract_ridges``.
+        options: the ``RidgeOptions`` of ``extract_ridges`` (min_length, rel_low, ...).
 
     Returns:
         (ellipse, plane_map, Ridges).
@@ -85,7 +91,7 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None, **opti
     mask = outline.mask(lum.shape, wall_band_px(outline))
     if not mask.any():
         raise RunError("the outline leaves no floor inside its wall band")
-    return outline, pmap, extract_ridges(lum, mask, correct_bias=correct_bias, **options)
+    return outline, pmap, extract_ridges(lum, mask, options, correct_bias=correct_bias)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,7 +112,9 @@ class Measurement:
     points: np.ndarray
 
 
-def measure(lum, wall, settings, outline=None, similarity=False, camera=None):
+def measure(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Settings,
+            outline: ImageEllipse | None = None, similarity: bool = False,
+            camera: Camera | None = None) -> Measurement:
     """Outline, plane map, ridges and the ridge points in the cavity frame of one photo.
 
     Arguments:
@@ -126,7 +134,7 @@ def measure(lum, wall, settings, outline=None, similarity=False, camera=None):
     """
     ex = settings.extraction
     ellipse, pmap, r = photo_ridges(lum, wall, outline, ex.correct_bias, camera,
-                                    min_length=ex.min_length_px)
+                                    RidgeOptions(min_length=ex.min_length_px))
     if similarity and pmap.kind == "affine":
         pmap = similarity_map(ellipse, wall)
     if len(r) < 10:

@@ -1,7 +1,7 @@
 """Round trips: render a scene with known parameters, run estimate-source on the render,
 compare the estimates with the truth in units of the reported sigma.
 
-The render goes through a PNG file and ``imageio.read_photo`` like a user's photo; the
+The render goes through a PNG file and ``photo.image.read_photo`` like a user's photo; the
 pipeline is given what a user would know (the cavity spec, the number of bounces and the
 camera's transfer curve), never the source or the reflectivity.
 """

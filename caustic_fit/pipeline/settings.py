@@ -6,6 +6,7 @@ can change a setting under another stage's feet (``dataclasses.replace`` makes a
 
 import dataclasses
 import math
+import os
 import tomllib
 import typing
 
@@ -135,7 +136,7 @@ def _build(tables, where):
     return Settings(**out)
 
 
-def load_settings(name, path=None):
+def load_settings(name: str, path: str | os.PathLike | None = None) -> Settings:
     """The settings of pipeline ``name``: the packaged defaults, overridden by ``path``.
 
     Arguments:
