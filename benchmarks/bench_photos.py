@@ -36,7 +36,7 @@ CASES = [("real-coffee-surface.webp", 1, None), ("real-empty-mug-floor.jpg", 1, 
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "caustic_fit.cli", *args],
+    return subprocess.run([sys.executable, "-m", "caustic_fit", *args],
                           capture_output=True, text=True)
 
 

@@ -13,9 +13,19 @@ import jax
 
 from caustic_fit.errors import InputError
 
-__all__ = ["MAX_CPU_DEVICES", "cache_dir", "configure", "require_x64"]
+__all__ = ["MAX_CPU_DEVICES", "NO_LIMITS", "cache_dir", "configure", "over_limit",
+           "require_x64"]
 
 MAX_CPU_DEVICES = 8
+NO_LIMITS = "CAUSTIC_FIT_NO_LIMITS"  # set to 1: the size limits (samples, bounces, rays) lift
+
+
+def over_limit(value, limit):
+    """The one-line complaint about ``value`` above the size limit ``limit``, or None
+    where it is within the limit or ``$CAUSTIC_FIT_NO_LIMITS`` is set (to anything but 0)."""
+    if value <= limit or os.environ.get(NO_LIMITS, "").strip() not in ("", "0"):
+        return None
+    return f"must be at most {limit:,} (a size limit; {NO_LIMITS}=1 lifts it), got {value:,}"
 
 
 def cache_dir():
@@ -25,6 +35,29 @@ def cache_dir():
         return Path(os.environ["CAUSTIC_FIT_CACHE"])
     base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
     return base / "caustic-fit" / "jax"
+
+
+def _cache_folder():
+    """The compile cache folder, made if missing; None where the default folder cannot be
+    made (the run then goes on without a persistent cache). A folder that exists but is
+    read-only is kept: its programs are read, and new ones stay in this process.
+
+    Raises:
+        InputError: ``$CAUSTIC_FIT_CACHE`` names a file, or a folder that cannot be made.
+    """
+    path = cache_dir()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        problem = None
+    except FileExistsError:
+        problem = "is a file, not a folder"
+    except OSError as err:
+        problem = f"cannot be made ({err.strerror or err})"
+    if problem is None:
+        return path
+    if os.environ.get("CAUSTIC_FIT_CACHE"):
+        raise InputError(f"CAUSTIC_FIT_CACHE: the compile cache folder {path} {problem}")
+    return None
 
 
 def _cpu_devices():
@@ -49,8 +82,12 @@ def configure():
     its backends; if it already has, everything still works on one device (the caustic
     model shards large ray batches over the devices, nothing else needs them).
 
+    The cache folder is made here; where ``$CAUSTIC_FIT_CACHE`` is not set and the
+    default folder cannot be made, compiled programs are not kept.
+
     Raises:
-        InputError: a bad ``$CAUSTIC_FIT_CPU_DEVICES``.
+        InputError: a bad ``$CAUSTIC_FIT_CPU_DEVICES``, or a ``$CAUSTIC_FIT_CACHE`` that
+            is a file or cannot be made.
     """
     devices = _cpu_devices()
     jax.config.update("jax_enable_x64", True)
@@ -59,8 +96,9 @@ def configure():
             jax.config.update("jax_num_cpu_devices", devices)
         except RuntimeError:
             pass
-    if jax.config.jax_compilation_cache_dir is None:
-        jax.config.update("jax_compilation_cache_dir", str(cache_dir()))
+    folder = None if jax.config.jax_compilation_cache_dir is not None else _cache_folder()
+    if folder is not None:
+        jax.config.update("jax_compilation_cache_dir", str(folder))
         # Without these two, JAX caches only programs that took over a second to compile.
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

@@ -1,6 +1,6 @@
 """The library's two errors; the command line turns them into exit codes 2 and 1."""
 
-__all__ = ["InputError", "OutlineNotFound", "RunError"]
+__all__ = ["InputError", "OutlineNotFound", "OutlineOffPhoto", "RunError"]
 
 
 class InputError(ValueError):
@@ -13,3 +13,7 @@ class RunError(RuntimeError):
 
 class OutlineNotFound(RunError):
     """No outline of the caustic plane was found in a photo (it can be given by hand)."""
+
+
+class OutlineOffPhoto(InputError):
+    """An outline given by hand whose centre lies off the photo."""

@@ -61,7 +61,12 @@ _REQUIRED = {
 
 
 def parse_spec(text: str) -> dict:
-    """``"kind:key=value,key=value"`` -> ``{"kind": kind, key: float, ...}``."""
+    """``"kind:key=value,key=value"`` -> ``{"kind": kind, key: float, ...}``.
+
+    Raises:
+        InputError: no kind, an item that is not KEY=VALUE, a value that is not a number,
+            or a key given twice.
+    """
     kind, sep, rest = text.partition(":")
     kind = kind.strip().lower()
     if not sep or not kind:
@@ -69,10 +74,13 @@ def parse_spec(text: str) -> dict:
     spec = {"kind": kind}
     for item in filter(None, (s.strip() for s in rest.split(","))):
         key, eq, value = item.partition("=")
-        if not eq or not key.strip():
+        key = key.strip()
+        if not eq or not key:
             raise InputError(f"malformed spec {text!r}: {item!r} is not KEY=VALUE")
+        if key in spec:
+            raise InputError(f"malformed spec {text!r}: {key} is given twice")
         try:
-            spec[key.strip()] = float(value)
+            spec[key] = float(value)
         except ValueError:
             raise InputError(
                 f"malformed spec {text!r}: {value.strip()!r} is not a number") from None

@@ -26,7 +26,7 @@ def main(argv=None):
         configure()
         return args.func(args)
     except InputError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
+        print(f"{PROG}: error: {message(err)}", file=sys.stderr)
         return 2
     except RunError as err:
         print(f"{PROG}: failed: {message(err)}", file=sys.stderr)

@@ -1,9 +1,18 @@
 """``caustic-fit caustic`` and ``caustic-fit figures``: the model's curves, no photo."""
 
+from pathlib import Path
+
 from caustic_fit import plot
-from caustic_fit.cli.args import int_at_least, unit_interval
+from caustic_fit.cli.args import check_output, int_at_least, unit_interval
+from caustic_fit.errors import InputError
 from caustic_fit.files import write_json
-from caustic_fit.optics.caustic import caustics, drawn_segments, theta_grid
+from caustic_fit.optics.caustic import (
+    MAX_BOUNCES,
+    MAX_SAMPLES,
+    caustics,
+    drawn_segments,
+    theta_grid,
+)
 from caustic_fit.specs import (
     check_source,
     source_from_spec,
@@ -24,9 +33,9 @@ def add_commands(sub):
     )
     p.add_argument("--cavity", required=True, metavar="SPEC", help="e.g. circle:radius=40")
     p.add_argument("--source", required=True, metavar="SPEC", help="e.g. point:x=20,y=5")
-    p.add_argument("--bounces", type=int_at_least(1), default=1, metavar="N")
+    p.add_argument("--bounces", type=int_at_least(1, MAX_BOUNCES), default=1, metavar="N")
     p.add_argument("--reflectivity", type=unit_interval, default=1.0, metavar="R")
-    p.add_argument("--samples", type=int_at_least(8), default=2000, metavar="M",
+    p.add_argument("--samples", type=int_at_least(8, MAX_SAMPLES), default=2000, metavar="M",
                    help="first-hit angles -pi + 2 pi j / M, j = 0..M-1 (default 2000)")
     p.add_argument("--method", choices=("autodiff", "coddington"), default="autodiff")
     p.add_argument("--json", metavar="PATH", help="write the result as JSON ('-': stdout)")
@@ -39,7 +48,7 @@ def add_commands(sub):
         description="Draw the configurations of the seed paper's Figures 3-10.",
     )
     p.add_argument("--out", required=True, metavar="DIR")
-    p.add_argument("--samples", type=int_at_least(8), default=4000, metavar="M")
+    p.add_argument("--samples", type=int_at_least(8, MAX_SAMPLES), default=4000, metavar="M")
     p.set_defaults(func=run_figures)
 
 
@@ -48,6 +57,8 @@ def run_caustic(args):
     wall = wall_from_spec(args.cavity)
     source = source_from_spec(args.source, wall)
     check_source(source, wall)
+    for path in (args.json, args.plot):
+        check_output(path)
     result = caustics(wall, source, theta_grid(args.samples), args.bounces, args.reflectivity,
                       method=args.method)
     if args.json:
@@ -83,6 +94,8 @@ def caustic_json(result, wall, source, reflectivity):
 
 def run_figures(args):
     """``caustic-fit figures``; returns the exit code."""
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise InputError(f"--out {args.out}: is a file, not a folder")
     for path in plot.save_paper_figures(args.out, samples=args.samples):
         print(path)
     return 0

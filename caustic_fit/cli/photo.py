@@ -3,6 +3,7 @@
 import cv2
 import numpy as np
 
+from caustic_fit.cli.args import add_photo_options, check_output, float_at_least
 from caustic_fit.errors import InputError, RunError
 from caustic_fit.files import write_json
 from caustic_fit.overlay import draw_ridges
@@ -13,7 +14,7 @@ from caustic_fit.photo.calibration import (
     load_camera,
     save_camera,
 )
-from caustic_fit.photo.ellipse import parse_outline
+from caustic_fit.photo.ellipse import check_inside, parse_outline
 from caustic_fit.photo.image import decode, read_photo
 from caustic_fit.photo.ridges import MIN_LENGTH, RidgeOptions
 from caustic_fit.pipeline.measure import photo_ridges
@@ -33,7 +34,8 @@ def add_commands(sub):
                    help="charuco:squares_x=7,squares_y=5,square=30,marker=22[,dict=DICT_5X5_100]")
     p.add_argument("-o", "--output", required=True, metavar="camera.toml",
                    help="camera file (.toml, or .yml/.yaml/.xml for OpenCV FileStorage)")
-    p.add_argument("--max-rms", type=float, default=MAX_RMS_PX, metavar="PX")
+    p.add_argument("--max-rms", type=float_at_least(0, above=True), default=MAX_RMS_PX,
+                   metavar="PX")
     p.add_argument("--json", metavar="PATH", help="write the result as JSON ('-': stdout)")
     p.set_defaults(func=run_calibrate)
 
@@ -42,15 +44,10 @@ def add_commands(sub):
         description="Find the outline of the caustic plane and the caustic ridges inside it, "
         "to subpixel accuracy, in pixels and in the cavity frame (bias-corrected).")
     p.add_argument("photo", metavar="PHOTO")
-    p.add_argument("--cavity", required=True, metavar="SPEC", help="e.g. circle:radius=40")
-    p.add_argument("--camera", metavar="CAMERA", help="camera.toml (or OpenCV YAML): undistort")
-    p.add_argument("--outline", metavar="CX,CY,A,B,ANGLE",
-                   help="the plane's outline by hand: centre, semi-axes (px), angle (deg)")
-    p.add_argument("--gamma", default="srgb", metavar="G",
-                   help="transfer curve of the file: srgb (default), linear, or an exponent")
+    add_photo_options(p)
     p.add_argument("--no-bias-correction", action="store_true",
                    help="report the profile maxima instead of the fitted caustic positions")
-    p.add_argument("--min-length", type=float, default=MIN_LENGTH, metavar="PX",
+    p.add_argument("--min-length", type=float_at_least(0), default=MIN_LENGTH, metavar="PX",
                    help=f"shortest ridge polyline kept, px (default {MIN_LENGTH:g})")
     p.add_argument("--no-relative-floor", action="store_true",
                    help="thresholds from the measured noise alone: no relative floors and no "
@@ -63,6 +60,8 @@ def add_commands(sub):
 def run_calibrate(args):
     """``caustic-fit calibrate``; returns the exit code."""
     board = board_from_spec(args.board)
+    for path in (args.output, args.json):
+        check_output(path)
     images = []
     for path in args.photos:
         code = decode(path)
@@ -95,15 +94,13 @@ def run_ridges(args):
     wall = wall_from_spec(args.cavity)
     ellipse = outline_arg(args.outline) if args.outline else None
     camera = load_camera(args.camera) if args.camera else None
+    for path in (args.json, args.overlay):
+        check_output(path)
     lum = read_photo(args.photo, gamma=args.gamma, camera=camera)
-    if ellipse is not None:
-        H, W = lum.shape
-        if not (0 <= ellipse.center[0] < W and 0 <= ellipse.center[1] < H):
-            raise InputError(f"--outline: the centre lies outside the {W} x {H} px photo")
+    if ellipse is not None:  # the same line as estimate-source's (photo_ridges checks too)
+        check_inside(ellipse, lum.shape, args.photo)
     if float(lum.max()) - float(lum.min()) <= 0:
         raise RunError(f"{args.photo}: the photo is uniform: no cup, no caustic")
-    if args.min_length < 0:
-        raise InputError(f"--min-length: must be >= 0, got {args.min_length:g}")
     if args.no_relative_floor:  # thresholds from the measured noise alone
         options = RidgeOptions(min_length=args.min_length, rel_low=0.0, rel_high=0.0,
                                adapt_noise=False)

@@ -1,42 +1,63 @@
 """``estimate-source``, ``fit-cavity``, ``roundtrip`` and ``demo``: photos to numbers."""
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
-from caustic_fit.cli.args import int_at_least, ray_count
-from caustic_fit.cli.batch import each_photo, progress_bar
+from caustic_fit.cli.args import PROG, add_photo_options, check_output, int_at_least, ray_count
+from caustic_fit.cli.batch import BatchProgress, each_photo, progress_bar, report_failure
 from caustic_fit.cli.photo import outline_arg
 from caustic_fit.errors import InputError, RunError
-from caustic_fit.files import write_json
+from caustic_fit.files import write_atomic, write_json
+from caustic_fit.optics.caustic import MAX_BOUNCES
 from caustic_fit.overlay import draw_fit
 from caustic_fit.photo.calibration import load_camera
 from caustic_fit.photo.image import read_photo
 from caustic_fit.pipeline import roundtrip
+from caustic_fit.pipeline.batch import (
+    CSV_COLUMNS,
+    EstimateJob,
+    csv_row,
+    done_keys,
+    estimate_photos,
+    expand_photos,
+    photo_key,
+)
 from caustic_fit.pipeline.cavity import cavity_doc, estimate_cavity_photo, fit_photos
-from caustic_fit.pipeline.estimate import estimate_photo
 from caustic_fit.pipeline.settings import load_settings
+from caustic_fit.records import append_jsonl, write_csv
 from caustic_fit.specs import parse_spec, wall_from_spec, wall_to_dict
 
 __all__ = ["add_commands", "family_arg"]
 
 
 def _photo_args(p, pipeline):
-    p.add_argument("photos", nargs="+", metavar="PHOTO")
-    p.add_argument("--cavity", required=True, metavar="SPEC", help="e.g. circle:radius=40")
-    p.add_argument("--camera", metavar="CAMERA", help="camera.toml (or OpenCV YAML): undistort")
-    p.add_argument("--outline", metavar="CX,CY,A,B,ANGLE",
-                   help="the plane's outline by hand: centre, semi-axes (px), angle (deg)")
-    p.add_argument("--bounces", type=int_at_least(1), metavar="N",
+    p.add_argument("photos", nargs="*", metavar="PHOTO", help="photo files or folders")
+    add_photo_options(p)
+    p.add_argument("--bounces", type=int_at_least(1, MAX_BOUNCES), metavar="N",
                    help="bounces in the model (default: the pipeline's model.bounces)")
-    p.add_argument("--gamma", default="srgb", metavar="G",
-                   help="transfer curve of the files: srgb (default), linear, or an exponent")
     p.add_argument("--pipeline", metavar="TOML",
                    help=f"settings overriding pipelines/{pipeline}.toml")
     p.add_argument("--json", metavar="PATH", help="write the result as JSON ('-': stdout)")
     p.add_argument("--overlay", metavar="PNG",
                    help="draw the fit on the photo (with several photos: PNG gets the "
                    "photo's name before its suffix)")
+
+
+def _batch_args(p):
+    p.add_argument("--photos-from", metavar="LIST",
+                   help="also the photos listed in LIST, one path a line (PHOTO may be a folder)")
+    p.add_argument("--jsonl", metavar="PATH",
+                   help="append each photo's result to PATH as it finishes (JSON Lines)")
+    p.add_argument("--resume", action="store_true",
+                   help="skip the photos whose result is in --jsonl already (same path and "
+                   "content)")
+    p.add_argument("--csv", metavar="PATH", help="a table with one row per photo ('-': stdout)")
+    p.add_argument("--jobs", type=int_at_least(1, maximum=256), default=1, metavar="N",
+                   help="worker processes (default 1); they share the compilation cache")
+    p.add_argument("--dask", metavar="ADDRESS",
+                   help="send the photos to this Dask scheduler (needs caustic-fit[dask])")
 
 
 def add_commands(sub):
@@ -47,6 +68,7 @@ def add_commands(sub):
         "(from_deg, inverse_distance) with a sigma, and the reflectivity where two bounce "
         "orders are visible.")
     _photo_args(p, "estimate-source")
+    _batch_args(p)
     p.set_defaults(func=run_estimate_source)
 
     p = sub.add_parser(
@@ -79,13 +101,6 @@ def add_commands(sub):
     p.add_argument("--out", default=".", metavar="DIR",
                    help="folder for demo.png and demo-overlay.png (default: here)")
     p.set_defaults(func=run_demo)
-
-
-def _overlay_path(template, photo, many):
-    if not many:
-        return template
-    t = Path(template)
-    return t.with_name(f"{t.stem}-{Path(photo).stem}{t.suffix}")
 
 
 def _read(photo, args, camera):
@@ -122,25 +137,62 @@ def _summary_line(doc):
 
 
 def run_estimate_source(args):
-    """``caustic-fit estimate-source``; returns the exit code."""
+    """``caustic-fit estimate-source``; returns the exit code (the worst photo's)."""
     settings = load_settings("estimate-source", args.pipeline)
-    wall, outline, camera = _common(args)
-    many = len(args.photos) > 1
+    wall_from_spec(args.cavity)  # bad input is refused before any photo is read
+    photos = expand_photos(args.photos, args.photos_from)
+    for path in (args.json, args.jsonl, args.csv, args.overlay):
+        check_output(path)
+    outline = outline_arg(args.outline) if args.outline else None
+    camera = load_camera(args.camera) if args.camera else None
+    job = EstimateJob(args.cavity, settings, args.bounces, outline, args.gamma, camera,
+                      args.overlay, many=len(photos) > 1)
+    kept = _resumed(args, photos)
+    todo = [p for p in photos if p not in kept]
+    new = {}
+    with BatchProgress(len(photos), "estimate-source", already=list(kept.values())) as progress:
+        for doc in estimate_photos(todo, job, args.jobs, args.dask):
+            if args.jsonl:
+                append_jsonl(args.jsonl, doc)
+            new[doc["photo"]] = doc
+            report_failure(doc)
+            progress.add(doc)
+    docs = [kept.get(p) or new[p] for p in photos]
+    return _batch_outputs(args, docs)
 
-    def work(photo):
-        pf = estimate_photo(_read(photo, args, camera), wall, settings, args.bounces, outline,
-                            photo, camera=camera)
-        if args.overlay:
-            draw_fit(_overlay_path(args.overlay, photo, many), pf)
-        return pf.doc
 
-    docs, code = each_photo(args.photos, work, "estimate-source")
-    _write(args, {"photos": docs} if many else docs[0])
-    if args.json != "-":
+def _resumed(args, photos):
+    """The photos' documents already in ``--jsonl`` (with ``--resume``), by photo; without
+    ``--resume`` the file is started anew."""
+    if not args.jsonl:
+        if args.resume:
+            raise InputError("--resume needs --jsonl PATH (the records to resume from)")
+        return {}
+    if not args.resume:
+        write_atomic(args.jsonl, lambda f: None)
+        return {}
+    done = done_keys(args.jsonl)
+    kept = {p: done[(p, photo_key(p))] for p in photos if (p, photo_key(p)) in done}
+    if kept:
+        print(f"{PROG}: resume: {len(kept)} of {len(photos)} photos already done in "
+              f"{args.jsonl}", file=sys.stderr)
+    return kept
+
+
+def _batch_outputs(args, docs):
+    """The summary document, the CSV and the summary lines; returns the exit code."""
+    many = len(docs) > 1
+    if args.json:
+        summary = {"photos": len(docs), "ok": sum(d.get("status") == "ok" for d in docs),
+                   "failed": sum(d.get("exit_code", 0) > 0 for d in docs)}
+        write_json({"photos": docs, "summary": summary} if many else docs[0], args.json)
+    if args.csv:
+        write_csv(args.csv, CSV_COLUMNS, [csv_row(d) for d in docs])
+    if args.json != "-" and args.csv != "-":
         for doc in docs:
             if "error" not in doc:  # a failed photo has had its line on stderr
                 print(_summary_line(doc))
-    return code
+    return max(d.get("exit_code", 0) for d in docs)
 
 
 def family_arg(text):
@@ -151,7 +203,7 @@ def family_arg(text):
         return "ellipse", None
     if kind == "fourier" and set(spec) == {"order"}:
         order = spec["order"]
-        if order != int(order) or not 2 <= order <= 32:
+        if not (math.isfinite(order) and order == int(order) and 2 <= order <= 32):
             raise argparse.ArgumentTypeError(f"order must be an integer in 2..32, got {order:g}")
         return "fourier", int(order)
     raise argparse.ArgumentTypeError(f"expected 'ellipse' or 'fourier:order=K', got {text!r}")
@@ -161,6 +213,8 @@ def run_fit_cavity(args):
     """``caustic-fit fit-cavity``; returns the exit code."""
     settings = load_settings("fit-cavity", args.pipeline)
     wall, outline, camera = _common(args)
+    args.photos = expand_photos(args.photos)
+    check_output(args.json)
     family, order = args.family
     fits = {}
 
@@ -191,6 +245,7 @@ def run_fit_cavity(args):
 
 def run_roundtrip(args):
     """``caustic-fit roundtrip``; returns the exit code."""
+    check_output(args.json)
     settings = load_settings("roundtrip", args.pipeline)
     total = len(args.scenes) * args.repeats
     with progress_bar(total, "roundtrip") as bar:

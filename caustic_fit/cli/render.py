@@ -4,10 +4,11 @@ import sys
 from pathlib import Path
 
 from caustic_fit import truth
-from caustic_fit.cli.args import int_at_least, ray_count
+from caustic_fit.cli.args import check_output, int_at_least, ray_count
 from caustic_fit.errors import InputError
 from caustic_fit.files import write_json
 from caustic_fit.render import CHUNK, load_scene, render, scene_path, write_image
+from caustic_fit.render.scene import MAX_SEED
 
 __all__ = ["add_commands"]
 
@@ -25,7 +26,7 @@ def add_commands(sub):
                    help="the photo (.png, .jpg); the sidecar goes to PHOTO.json")
     p.add_argument("--rays", type=ray_count, metavar="N",
                    help="rays to trace (default: the scene's)")
-    p.add_argument("--seed", type=int_at_least(0), metavar="S",
+    p.add_argument("--seed", type=int_at_least(0, maximum=MAX_SEED), metavar="S",
                    help="random seed (default: the scene's)")
     p.add_argument("--no-progress", action="store_true", help="never draw a progress bar")
     p.set_defaults(func=run_render)
@@ -39,6 +40,8 @@ def run_render(args):
         raise InputError(f"output {out}: expected a .png, .jpg or .jpeg file name")
     if not out.parent.is_dir():
         raise InputError(f"output folder {out.parent} does not exist")
+    for path in (out, out.with_suffix(".json")):
+        check_output(path)
     rays = scene.rays if args.rays is None else args.rays
     show = not args.no_progress and sys.stderr.isatty() and rays >= 20 * CHUNK
     result = render(scene, rays=args.rays, seed=args.seed, progress=show)

@@ -32,9 +32,14 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 
 from caustic_fit.optics.numerics import cross, dot, safe_div, safe_normalize, unit
 
-__all__ = ["CHUNK", "METHODS", "Caustic", "caustics", "drawn_segments", "theta_grid"]
+__all__ = ["CHUNK", "MAX_BOUNCES", "MAX_SAMPLES", "METHODS", "Caustic", "caustics",
+           "drawn_segments", "theta_grid"]
 
 METHODS = ("autodiff", "coddington")
+# Size limits of the command line and the pipeline settings (the Python API takes any
+# size): 10^6 samples of 50 bounces already hold gigabytes of float64 rays.
+MAX_SAMPLES = 1_000_000
+MAX_BOUNCES = 50
 
 
 class Caustic(eqx.Module):

@@ -36,15 +36,16 @@ from caustic_fit.errors import InputError, RunError
 from caustic_fit.files import write_atomic
 from caustic_fit.specs import parse_spec
 
-__all__ = ["MAX_RMS_PX", "Camera", "board_from_spec", "calibrate", "detect", "load_camera",
-           "save_camera"]
+__all__ = ["DIST_LENGTHS", "MAX_RMS_PX", "MAX_SIDE_PX", "Camera", "board_from_spec",
+           "calibrate", "detect", "load_camera", "save_camera"]
 
 MAX_RMS_PX = 1.0  # default refusal threshold of the calibration
 
 
 @dataclasses.dataclass(frozen=True)
 class Camera:
-    """Intrinsics K (3 x 3), distortion (5,) and the image size (width, height) in px."""
+    """Intrinsics K (3 x 3), distortion (4, 5, 8, 12 or 14 coefficients) and the image size
+    (width, height) in px."""
 
     K: np.ndarray
     dist: np.ndarray
@@ -73,54 +74,123 @@ class Camera:
 
 
 def save_camera(camera, path):
-    """Write ``camera`` to ``path``: TOML, or OpenCV FileStorage for .yml/.yaml/.xml."""
+    """Write ``camera`` to ``path`` (atomically): TOML, or OpenCV FileStorage for
+    .yml/.yaml/.xml."""
     path = Path(path)
     if path.suffix.lower() in (".yml", ".yaml", ".xml"):
-        tmp = path.with_name("." + path.name + ".tmp" + path.suffix)
-        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
+        fs = cv2.FileStorage(path.name, cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY)
         fs.write("image_width", int(camera.size[0]))
         fs.write("image_height", int(camera.size[1]))
         fs.write("camera_matrix", np.asarray(camera.K, np.float64))
         fs.write("distortion_coefficients", np.asarray(camera.dist, np.float64).reshape(1, -1))
         if math.isfinite(camera.rms_px):
             fs.write("rms_px", float(camera.rms_px))
-        fs.release()
-        tmp.replace(path)
-        return
-    text = camera.to_toml()
+        text = fs.releaseAndGetString()
+    else:
+        text = camera.to_toml()
     write_atomic(path, lambda f: f.write(text.encode()))
 
 
+DIST_LENGTHS = (4, 5, 8, 12, 14)  # the distortion models OpenCV knows
+MAX_SIDE_PX = 100_000  # a camera's width and height
+
+
+def _number(value, key):
+    """``value`` as a float, or ValueError naming ``key`` (a bool is no number)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{key} must be a number, got {value!r}")
+    return float(value)
+
+
+def _read_storage(path):
+    """(K, dist, width, height, rms) of an OpenCV FileStorage file."""
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError):
+        raise ValueError("not an OpenCV FileStorage file (YAML or XML)") from None
+    try:
+        keys = ("camera_matrix", "distortion_coefficients", "image_width", "image_height")
+        nodes = {k: fs.getNode(k) for k in keys + ("rms_px",)}
+        missing = [k for k in keys if nodes[k].empty()]
+        if missing:
+            raise ValueError(f"missing {', '.join(missing)}")
+        K, d = nodes["camera_matrix"].mat(), nodes["distortion_coefficients"].mat()
+        if K is None or d is None:
+            raise ValueError("camera_matrix and distortion_coefficients must be matrices")
+        w, h, rms = (nodes[k].real() if nodes[k].isInt() or nodes[k].isReal() else None
+                     for k in ("image_width", "image_height", "rms_px"))
+        if w is None or h is None:
+            raise ValueError("image_width and image_height must be numbers")
+        return K, d, w, h, float("nan") if rms is None else rms
+    finally:
+        fs.release()
+
+
+def _read_toml(path):
+    """(K, dist, width, height, rms) of a camera.toml."""
+    try:
+        t = tomllib.loads(path.read_text()).get("camera")
+    except UnicodeDecodeError:
+        raise ValueError("not a text file (TOML is UTF-8)") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"not valid TOML ({err})") from None
+    if not isinstance(t, dict):
+        raise ValueError("no [camera] table")
+    missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in t]
+    if missing:
+        raise ValueError(f"missing {', '.join(missing)}")
+    fx, fy, cx, cy = (_number(t[k], k) for k in ("fx", "fy", "cx", "cy"))
+    d = t.get("dist", [0.0] * 5)
+    if not isinstance(d, list):
+        raise ValueError(f"dist must be a list of numbers, got {d!r}")
+    d = [_number(v, "dist") for v in d]
+    w, h = (_number(t[k], k) for k in ("width", "height"))
+    rms = _number(t["rms_px"], "rms_px") if "rms_px" in t else float("nan")
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], float), d, w, h, rms
+
+
+def _check_camera(K, d, w, h):
+    """The camera's (K, dist, (width, height)), or ValueError saying what is wrong."""
+    K, d = np.asarray(K, float), np.asarray(d, float).ravel()
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"the camera matrix must be 3 x 3 finite numbers, got shape {K.shape}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise ValueError(f"the focal lengths fx, fy must be > 0, got {K[0, 0]:g}, {K[1, 1]:g}")
+    if K[1, 0] != 0 or list(K[2]) != [0, 0, 1]:
+        raise ValueError("the camera matrix must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+    if d.size not in DIST_LENGTHS or not np.all(np.isfinite(d)):
+        raise ValueError(f"dist must hold {', '.join(map(str, DIST_LENGTHS[:-1]))} or "
+                         f"{DIST_LENGTHS[-1]} finite coefficients, got {d.size}")
+    for key, v in (("width", w), ("height", h)):
+        if not (math.isfinite(v) and v == int(v) and 1 <= v <= MAX_SIDE_PX):
+            raise ValueError(f"{key} must be a whole number of pixels in 1..{MAX_SIDE_PX}, "
+                             f"got {v:g}")
+    return K, d, (int(w), int(h))
+
+
 def load_camera(path):
-    """Read a camera.toml or an OpenCV FileStorage YAML/XML; ``InputError`` if unusable."""
+    """Read a camera.toml or an OpenCV FileStorage YAML/XML.
+
+    Raises:
+        InputError: no such file, a file that is not a camera, a missing key, or a value
+            out of range: the focal lengths <= 0, a camera matrix that is not one, a
+            distortion vector of a length OpenCV does not know (``DIST_LENGTHS``), a width
+            or height that is not a whole number of pixels (one line naming the key).
+    """
     path = Path(path)
     if not path.is_file():
         raise InputError(f"camera {path}: no such file")
     try:
         if path.suffix.lower() in (".yml", ".yaml", ".xml"):
-            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-            K = fs.getNode("camera_matrix").mat()
-            d = fs.getNode("distortion_coefficients").mat()
-            w, h = fs.getNode("image_width").real(), fs.getNode("image_height").real()
-            rms = fs.getNode("rms_px").real() if not fs.getNode("rms_px").empty() else float("nan")
-            fs.release()
-            if K is None or d is None:
-                raise ValueError("camera_matrix or distortion_coefficients missing")
+            K, d, w, h, rms = _read_storage(path)
         else:
-            t = tomllib.loads(path.read_text()).get("camera")
-            if t is None:
-                raise ValueError("no [camera] table")
-            K = np.array([[t["fx"], 0, t["cx"]], [0, t["fy"], t["cy"]], [0, 0, 1]], float)
-            d = np.array(t.get("dist", [0.0] * 5), float)
-            w, h, rms = t["width"], t["height"], float(t.get("rms_px", float("nan")))
-    except (KeyError, ValueError, TypeError, OSError, UnicodeDecodeError, cv2.error,
-            tomllib.TOMLDecodeError) as err:
+            K, d, w, h, rms = _read_toml(path)
+        K, d, size = _check_camera(K, d, w, h)
+    except OSError as err:
+        raise InputError(f"camera {path}: cannot be read ({err.strerror or err})") from None
+    except (ValueError, TypeError, cv2.error) as err:
         raise InputError(f"camera {path}: {err}") from None
-    K, d = np.asarray(K, float), np.asarray(d, float).ravel()
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 \
-            or not np.all(np.isfinite(d)) or not (int(w) > 0 and int(h) > 0):
-        raise InputError(f"camera {path}: the intrinsics are not a valid camera")
-    return Camera(K, d, (int(w), int(h)), rms)
+    return Camera(K, d, size, rms)
 
 
 _BOARD_KEYS = {"squares_x", "squares_y", "square", "marker", "dict"}
@@ -129,13 +199,15 @@ _BOARD_KEYS = {"squares_x", "squares_y", "square", "marker", "dict"}
 def board_from_spec(text):
     """``charuco:squares_x=7,squares_y=5,square=30,marker=22[,dict=DICT_5X5_100]`` -> board."""
     text = str(text)
-    dict_name = "DICT_5X5_100"
-    parts = []
+    names, parts = [], []
     for item in text.split(":", 1)[-1].split(","):
         if item.strip().lower().startswith("dict="):
-            dict_name = item.split("=", 1)[1].strip().upper()
+            names.append(item.split("=", 1)[1].strip().upper())
         else:
             parts.append(item)
+    if len(names) > 1:
+        raise InputError(f"board {text!r}: dict is given twice")
+    dict_name = names[0] if names else "DICT_5X5_100"
     spec = parse_spec(text.split(":", 1)[0] + ":" + ",".join(parts))
     if spec.pop("kind") != "charuco":
         raise InputError(f"board {text!r}: expected "
@@ -146,14 +218,21 @@ def board_from_spec(text):
         what = (f"unknown key {', '.join(sorted(unknown))}" if unknown
                 else f"missing {', '.join(sorted(missing))}")
         raise InputError(f"board {text!r}: {what}")
-    nx, ny = int(spec["squares_x"]), int(spec["squares_y"])
-    if nx < 3 or ny < 3 or nx != spec["squares_x"] or ny != spec["squares_y"]:
-        raise InputError(f"board {text!r}: squares_x and squares_y must be whole numbers >= 3")
+    if not all(map(math.isfinite, spec.values())):
+        raise InputError(f"board {text!r}: every value must be finite")
+    nx, ny = spec["squares_x"], spec["squares_y"]
+    if not (3 <= nx <= 1000 and 3 <= ny <= 1000 and nx == int(nx) and ny == int(ny)):
+        raise InputError(f"board {text!r}: squares_x and squares_y must be whole numbers in "
+                         "3..1000")
+    nx, ny = int(nx), int(ny)
     if not 0 < spec["marker"] < spec["square"]:
         raise InputError(f"board {text!r}: need 0 < marker < square")
-    if not hasattr(cv2.aruco, dict_name):
+    if not dict_name.startswith("DICT_") or not hasattr(cv2.aruco, dict_name):
         raise InputError(f"board {text!r}: unknown ArUco dictionary {dict_name}")
     dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dict_name))
+    markers, known = nx * ny // 2, dictionary.bytesList.shape[0]
+    if markers > known:
+        raise InputError(f"board {text!r}: {markers} markers, but {dict_name} has only {known}")
     return cv2.aruco.CharucoBoard((nx, ny), spec["square"], spec["marker"], dictionary)
 
 

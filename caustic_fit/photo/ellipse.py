@@ -9,9 +9,9 @@ import math
 import cv2
 import numpy as np
 
-from caustic_fit.errors import InputError
+from caustic_fit.errors import InputError, OutlineOffPhoto
 
-__all__ = ["ImageEllipse", "parse_outline"]
+__all__ = ["ImageEllipse", "check_inside", "parse_outline"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,3 +94,21 @@ def parse_outline(text):
     if vals[2] <= 0 or vals[3] <= 0:
         raise InputError(f"outline {text!r}: the semi-axes a and b must be > 0")
     return ImageEllipse.make(vals[:2], vals[2:4], vals[4])
+
+
+def check_inside(outline, shape, name=None):
+    """Refuse an outline given by hand whose centre lies off the image.
+
+    Arguments:
+        outline: an ``ImageEllipse``. shape: the image's (H, W[, ...]).
+        name: the photo, put before the message where given.
+
+    Raises:
+        OutlineOffPhoto: the centre is not inside the image (an ``InputError``).
+    """
+    h, w = shape[:2]
+    u, v = outline.center
+    if not (0 <= u < w and 0 <= v < h):
+        where = f"{name}: " if name else ""
+        raise OutlineOffPhoto(f"{where}the outline's centre ({u:g}, {v:g}) px lies outside the "
+                         f"{w} x {h} px photo")

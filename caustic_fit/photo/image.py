@@ -11,7 +11,10 @@ Failure: an unreadable file, an image that is empty or too small, or a bad optio
 ``caustic_fit.errors.InputError`` with one line that names the file (exit code 2).
 """
 
+import contextlib
 import os
+import sys
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -107,6 +110,28 @@ def to_luminance(image: np.ndarray, gamma: str | float = "srgb",
     return np.ascontiguousarray(lin, dtype=np.float32)
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+@contextlib.contextmanager
+def _quiet_stderr():
+    """Keep what C libraries print on file descriptor 2 (libpng's "libpng error: ...",
+    libjpeg's warnings) out of the command's one line: it goes to a scratch file."""
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no descriptor 2 at all: nothing to keep quiet
+        yield
+        return
+    try:
+        with tempfile.TemporaryFile() as sink:
+            os.dup2(sink.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def decode(path):
     """Decode an image file to its code values, upright (EXIF orientation applied).
 
@@ -114,17 +139,24 @@ def decode(path):
         (H, W) or (H, W, 3) uint8 / uint16 / float32 array in OpenCV channel order.
 
     Raises:
-        InputError: no such file, not a readable image, an unknown format.
+        InputError: no such file, not a readable image, a truncated PNG, an unknown
+            format.
     """
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such file")
-    data = np.fromfile(str(path), np.uint8)
+    try:
+        data = np.fromfile(str(path), np.uint8)
+    except OSError as err:
+        raise InputError(f"{path}: cannot be read ({err.strerror or err})") from None
     if data.size == 0:
         raise InputError(f"{path}: the file is empty, not an image")
     # ANYDEPTH keeps 16 bits, ANYCOLOR keeps grey as grey; unlike IMREAD_UNCHANGED these
     # flags let OpenCV apply the EXIF orientation (the alpha channel is dropped, unused)
-    img = cv2.imdecode(data, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+    with _quiet_stderr():
+        img = cv2.imdecode(data, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+    if img is None and data[:8].tobytes() == _PNG_SIGNATURE and b"IEND" not in data.tobytes():
+        raise InputError(f"{path}: a truncated PNG file (no IEND chunk at its end)")
     if img is None:
         raise InputError(f"{path}: not a readable image (expected PNG, JPEG, TIFF or WebP)")
     return img

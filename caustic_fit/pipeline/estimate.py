@@ -202,9 +202,19 @@ def source_doc(result, wall, pmap):
            "from_deg": math.degrees(float(p.from_angle)), "inverse_distance": q,
            "sigma": {"from_deg": math.degrees(float(s.from_angle)), "inverse_distance": sq,
                      "x": None if parallel else float(math.sqrt(max(cxy[0, 0], 0.0))),
-                     "y": None if parallel else float(math.sqrt(max(cxy[1, 1], 0.0)))}}
+                     "y": None if parallel else float(math.sqrt(max(cxy[1, 1], 0.0)))},
+           "covariance": _covariance_doc(cov, None if parallel else cxy)}
     px = None if parallel else data_frame_px(p, result.problem, pmap, xy[None])[0].tolist()
     return doc, px
+
+
+def _covariance_doc(cov, cxy):
+    """The source's covariances: of (from_deg, inverse_distance), the first two of
+    ``ravel_pytree(SourceParams)``, and of (x, y) where the light is a point."""
+    d = np.array([math.degrees(1.0), 1.0])
+    doc = {"from_deg, inverse_distance": (np.asarray(cov)[:2, :2] * np.outer(d, d)).tolist()}
+    doc["x, y"] = None if cxy is None else np.asarray(cxy).tolist()
+    return doc
 
 
 def finite_or_null(obj):

@@ -10,7 +10,7 @@ from jaxtyping import Float
 from caustic_fit.errors import RunError
 from caustic_fit.optics.wall import AbstractWall
 from caustic_fit.photo.calibration import Camera
-from caustic_fit.photo.ellipse import ImageEllipse
+from caustic_fit.photo.ellipse import ImageEllipse, check_inside
 from caustic_fit.photo.outline import find_outlines, floor_below_rim
 from caustic_fit.photo.plane import PlaneMap, footprint_ellipse, plane_homography, plane_map
 from caustic_fit.photo.ridges import RidgeOptions, Ridges, extract_ridges, wall_band_px
@@ -65,11 +65,14 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
         (ellipse, plane_map, Ridges).
 
     Raises:
-        RunError: no outline found. InputError: the cavity does not fit the outline, or
-            an oblique view with a camera of a wall that is not a circle.
+        RunError: no outline found. InputError: an outline given whose centre lies off
+            the image, the cavity does not fit the outline, or an oblique view with a
+            camera of a wall that is not a circle.
     """
     rim = None
-    if outline is None:
+    if outline is not None:
+        check_inside(outline, lum.shape)
+    else:
         cx, cy, A, B, _ = footprint_ellipse(wall)
         outline, rim = find_outlines(lum, cavity_aspect=B / A)
     a, b = outline.axes

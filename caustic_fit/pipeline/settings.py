@@ -10,12 +10,58 @@ import os
 import tomllib
 import typing
 
+from caustic_fit.config import over_limit
 from caustic_fit.errors import InputError
+from caustic_fit.optics.caustic import MAX_BOUNCES, MAX_SAMPLES
 from caustic_fit.specs import data_dir
 
-__all__ = ["PIPELINES", "Settings", "load_settings"]
+__all__ = ["PIPELINES", "RANGES", "Range", "Settings", "load_settings"]
 
 PIPELINES = ("estimate-source", "fit-cavity", "roundtrip")
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """The valid values of one setting: >= ``low`` (> ``low`` where ``above``), <= ``high``
+    (a bound of what makes sense), and <= ``limit`` (a size limit, which
+    ``$CAUSTIC_FIT_NO_LIMITS`` lifts). For a list, the range of its length."""
+
+    low: float
+    above: bool = False
+    high: float | None = None
+    limit: int | None = None
+
+    def complaint(self, value):
+        """What is wrong with ``value`` (a number), or None."""
+        low_ok = value > self.low if self.above else value >= self.low
+        if not low_ok or (self.high is not None and value > self.high):
+            if self.high is not None:
+                return f"must be in [{self.low:g}, {self.high:g}], got {value!r}"
+            return f"must be {'>' if self.above else '>='} {self.low:g}, got {value!r}"
+        return None if self.limit is None else over_limit(value, self.limit)
+
+
+# Every setting but the switches (bool), by table.key; a list's range is its length's.
+RANGES = {
+    "extraction.min_length_px": Range(0),
+    "extraction.max_points": Range(10, limit=1_000_000),  # < 10: "no caustic ridges"
+    "extraction.min_inlier_fraction": Range(0, high=1),
+    "model.bounces": Range(1, limit=MAX_BOUNCES),
+    "model.samples": Range(8, limit=MAX_SAMPLES),
+    "starts.azimuths": Range(1, limit=360),
+    "starts.inverse_distances": Range(1, limit=64),
+    "starts.score_scale": Range(0, above=True),
+    "starts.score_coverage_weight": Range(0),
+    "starts.keep": Range(1, limit=64),
+    "solver.rtol": Range(0, above=True),
+    "solver.atol": Range(0, above=True),
+    "solver.max_steps": Range(1, limit=100_000),
+    "robust.scale": Range(0, above=True),
+    "robust.coverage_weight": Range(0),
+    "frame.shift_sigma": Range(0, above=True),
+    "frame.rotation_sigma_deg": Range(0, above=True),
+    "frame.scale_sigma": Range(0, above=True),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,6 +147,8 @@ def _read(path, where):
         raise InputError(f"{where}: not valid TOML ({err})") from None
     except UnicodeDecodeError:
         raise InputError(f"{where}: not valid TOML (not UTF-8 text)") from None
+    except OSError as err:
+        raise InputError(f"{where}: cannot be read ({err.strerror or err})") from None
 
 
 def _value(kind, value, where):
@@ -117,11 +165,22 @@ def _value(kind, value, where):
             isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
         value = tuple(float(v) for v in value) if ok else value
     if not ok:
-        name = "list of numbers" if kind not in (bool, int, float) else kind.__name__
+        name = "a list of numbers" if kind not in (bool, int, float) else kind.__name__
         raise InputError(f"{where} must be {name}, got {value!r}")
     if kind is not bool and not all(map(math.isfinite, value if isinstance(value, tuple)
                                         else (value,))):
         raise InputError(f"{where} must be finite, got {value!r}")
+    return value
+
+
+def _checked(kind, value, key, where):
+    """``_value`` of setting ``key`` (table.key), in its ``RANGES`` entry."""
+    value = _value(kind, value, f"{where}: {key}")
+    if kind is not bool:
+        complaint = RANGES[key].complaint(len(value) if isinstance(value, tuple) else value)
+        if complaint:
+            what = f"{key} (the number of values)" if isinstance(value, tuple) else key
+            raise InputError(f"{where}: {what} {complaint}")
     return value
 
 
@@ -131,8 +190,8 @@ def _build(tables, where):
     for field in dataclasses.fields(Settings):
         cls = field.type
         hints = typing.get_type_hints(cls)
-        out[field.name] = cls(**{k: _value(hints[k], tables[field.name][k],
-                                           f"{where}: {field.name}.{k}") for k in hints})
+        out[field.name] = cls(**{k: _checked(hints[k], tables[field.name][k],
+                                             f"{field.name}.{k}", where) for k in hints})
     return Settings(**out)
 
 
@@ -148,7 +207,7 @@ def load_settings(name: str, path: str | os.PathLike | None = None) -> Settings:
 
     Raises:
         InputError: an unreadable file, an unknown table or key, or a value of the wrong
-            type, named in the message.
+            type or out of its range (``RANGES``), named in the message.
     """
     tables = _read(data_dir("pipelines") / f"{name}.toml", f"pipelines/{name}.toml")
     if path is not None:

@@ -16,10 +16,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from caustic_fit import errors, specs
+from caustic_fit.config import over_limit
 from caustic_fit.render.camera import camera_from_table
 from caustic_fit.render.tables import REQUIRED, check, check_table, check_value
 
-__all__ = ["Scene", "load_scene", "parse_scene", "scene_path"]
+__all__ = ["MAX_RAYS", "MAX_SEED", "Scene", "load_scene", "parse_scene", "scene_path"]
+
+MAX_RAYS = 10**10  # a size limit, 15 min to 1 h on 2 cores ($CAUSTIC_FIT_NO_LIMITS lifts it)
+MAX_SEED = 2**63 - 1  # the largest seed JAX's random keys take
 
 # table -> key -> (kind, default). Kinds: "num", "int", "str", "bool", "vec2", "vec3".
 _SCHEMA = {
@@ -175,7 +179,10 @@ def parse_scene(data):
     check(extras["texture_period_mm"] > 0, "extras.texture_period_mm must be > 0")
     check(extras["vignetting"] < 1, "extras.vignetting must be < 1")
     check(render["rays"] >= 1, f"render.rays must be >= 1, got {render['rays']}")
-    check(render["seed"] >= 0, f"render.seed must be >= 0, got {render['seed']}")
+    too_many = over_limit(render["rays"], MAX_RAYS)
+    check(too_many is None, f"render.rays {too_many}")
+    check(0 <= render["seed"] <= MAX_SEED,
+          f"render.seed must be in 0..{MAX_SEED}, got {render['seed']}")
 
     camera, tables["camera"] = camera_from_table(data["camera"], wall, D)
     tables["cavity"] = specs.wall_to_dict(wall)
