@@ -101,6 +101,8 @@ def write_atomic(path, write):
         with os.fdopen(fd, "wb") as f:
             os.fchmod(f.fileno(), mode)
             write(f)
+            f.flush()
+            os.fsync(f.fileno())  # else a power loss can leave a complete-looking empty file
         os.replace(tmp, target)
     except OSError as err:
         Path(tmp).unlink(missing_ok=True)

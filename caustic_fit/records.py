@@ -20,8 +20,13 @@ def append_jsonl(path: str | os.PathLike, doc: dict) -> None:
         ValueError: ``doc`` holds a NaN or an infinity. OSError: the file cannot be written.
     """
     line = json.dumps(doc, allow_nan=False, separators=(",", ":")) + "\n"
-    with open(path, "a", encoding="utf-8") as f:
-        f.write(line)
+    with open(path, "ab") as f:
+        if f.tell() > 0:  # a line cut by a killed batch must not swallow this one
+            with open(path, "rb") as g:
+                g.seek(-1, os.SEEK_END)
+                if g.read(1) != b"\n":
+                    line = "\n" + line
+        f.write(line.encode())
         f.flush()
         os.fsync(f.fileno())
 

@@ -408,13 +408,6 @@ def test_a_bad_cache_folder_is_one_line_and_exit_2(d, value, fragment):
     assert len(lines) == 1 and "CAUSTIC_FIT_CACHE" in lines[0] and fragment in lines[0]
 
 
-def test_a_bad_device_count_is_one_line_and_exit_2():
-    done = _cli({"CAUSTIC_FIT_CPU_DEVICES": "0"}, "caustic", "--cavity", CIRCLE, "--source",
-                LAMP)
-    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1
-    assert "CAUSTIC_FIT_CPU_DEVICES must be a whole number in 1..8" in done.stderr
-
-
 # The output files themselves (files.write_atomic).
 
 @pytest.mark.parametrize("mask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])

@@ -19,6 +19,7 @@ import pytest
 
 from caustic_fit import pipeline, render
 from caustic_fit.cli import main
+from caustic_fit.cli.batch import exit_code
 from caustic_fit.pipeline.batch import EstimateJob, expand_photos, run_photo
 from caustic_fit.records import read_jsonl
 
@@ -66,7 +67,7 @@ def test_a_batch_with_corrupt_photos_keeps_every_good_result(batch, tmp_path, ca
         assert by[p]["status"] == "ok" and s["kind"] == "point"
         assert abs(s["x"] - 12.0) < 0.5 and abs(s["y"] - 6.0) < 0.5  # the render's lamp
     for p, reason in zip(photos[8:], ("not a readable image", "a truncated PNG")):
-        assert by[p]["status"] == "error" and by[p]["exit_code"] == 2
+        assert by[p]["status"] == "error" and by[p]["exit_code"] == 2  # the command's code
         assert reason in by[p]["error"] and f"{p}" in err
     rows = list(csv.DictReader(out["csv"].open()))
     assert [r["photo"] for r in rows] == photos
@@ -129,7 +130,7 @@ def test_a_failed_overlay_is_reported_and_the_fit_kept(batch, tmp_path):
     job = EstimateJob("circle:radius=40", pipeline.load_settings("estimate-source", settings),
                       bounces=2, gamma=2.2, overlay=str(blocker / "o.png"))
     doc = run_photo(job, photos[0])
-    assert doc["status"] == "ok" and doc["exit_code"] == 1
+    assert doc["status"] == "ok" and exit_code(doc) == 1
     assert abs(doc["source"]["x"] - 12.0) < 0.5
     assert doc["overlay"]["path"] == str(blocker / "o.png") and doc["overlay"]["error"]
 
@@ -173,3 +174,43 @@ def test_photos_go_to_a_dask_cluster_and_come_back(batch, tmp_path, capsys):
     assert sorted(records) == photos[8:]
     assert "not a readable image" in records[photos[8]]["error"]
     assert "a truncated PNG" in records[photos[9]]["error"]
+
+
+def test_worker_processes_return_every_record(batch, tmp_path, capsys):
+    """--jobs 2: the job (an outline by hand among it) pickled to two spawned workers,
+    every photo's record back once, in the input's order in the table."""
+    _, photos, _ = batch
+    out = tmp_path / "r.csv"
+    code = main(["estimate-source", *photos[8:], photos[8], *COMMON, "--outline",
+                 "250,250,200,200,0", "--jobs", "2", "--csv", str(out)])
+    capsys.readouterr()
+    assert code == 2
+    rows = list(csv.DictReader(out.open()))
+    assert [r["photo"] for r in rows] == photos[8:]  # the photo given twice counts once
+    assert [r["status"] for r in rows] == ["error", "error"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--json", "-", "--csv", "-"], "only one of them can go to stdout"),
+    (["--jsonl", "-"], "the records need a file"),
+    (["--jobs", "2", "--dask", "tcp://127.0.0.1:1"], "not allowed with argument"),
+    (["--dask", "not-an-address"], "Dask scheduler not-an-address: cannot connect"),
+])
+def test_conflicting_batch_options_are_refused(batch, argv, message, capsys):
+    _, photos, _ = batch
+    code = main(["estimate-source", *photos[8:], *COMMON, *argv])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and message in err, err
+
+
+def test_resume_redoes_the_photos_when_the_settings_change(batch, tmp_path, capsys):
+    _, photos, _ = batch
+    jsonl = tmp_path / "r.jsonl"
+    argv = ["estimate-source", *photos[8:], "--cavity", "circle:radius=40", "--jsonl",
+            str(jsonl)]
+    assert main(argv) == 2
+    assert main([*argv, "--resume"]) == 2
+    assert "resume: 2 of 2 photos already done" in capsys.readouterr().err
+    assert main([*argv, "--resume", "--gamma", "linear"]) == 2
+    assert "resume:" not in capsys.readouterr().err  # another transfer curve: redone
+    assert len(read_jsonl(jsonl)) == 4

@@ -79,7 +79,9 @@ def test_one_bad_photo_does_not_lose_the_batch(capsys, photo, tmp_path):
     code, _, err = run(capsys, "estimate-source", bad, photo, "--cavity", "circle:radius=40",
                        "--bounces", 3, "--gamma", 2.2, "--json", out)
     assert code == 2
-    assert err.count("\n") == 1 and "notes.png" in err and "Traceback" not in err
+    # a batch's progress goes to stderr as plain lines when it is no terminal
+    said = [ln for ln in err.splitlines() if not ln.startswith("estimate-source: ")]
+    assert len(said) == 1 and "notes.png" in said[0] and "Traceback" not in err
     docs = json.loads(out.read_text())["photos"]
     assert docs[0]["exit_code"] == 2 and "error" in docs[0]
     assert docs[1]["fit"]["converged"]

@@ -18,7 +18,7 @@ from rich.progress import (
 from caustic_fit.cli.args import PROG, hint, message
 from caustic_fit.errors import InputError, RunError
 
-__all__ = ["BatchProgress", "each_photo", "progress_bar", "report_failure"]
+__all__ = ["BatchProgress", "each_photo", "exit_code", "progress_bar", "report_failure"]
 
 
 def progress_bar(total, what):
@@ -46,6 +46,7 @@ class BatchProgress:
         self.tty = self.stream.isatty()
         self.started = self.last = time.monotonic()
         self.bar = None
+        self.said = None  # the count of the last plain line
 
     def __enter__(self):
         if not self.quiet and self.tty:
@@ -69,7 +70,7 @@ class BatchProgress:
             self._line()
 
     def _line(self):
-        self.last = time.monotonic()
+        self.last, self.said = time.monotonic(), self.done
         new, left = self.done - self.already, self.total - self.done
         eta = (self.last - self.started) / new * left if new else float("nan")
         when = f", {_duration(eta)} left" if new and left else ""
@@ -79,7 +80,7 @@ class BatchProgress:
     def __exit__(self, *exc):
         if self.bar is not None:
             self.bar.__exit__(*exc)
-        elif not self.quiet:
+        elif not self.quiet and self.said != self.done:
             self._line()
         return False
 
@@ -87,6 +88,18 @@ class BatchProgress:
 def _duration(seconds):
     s = int(round(seconds))
     return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+def exit_code(doc):
+    """The exit code a photo's document stands for: 0 ok; 1 the work failed, the fit did
+    not converge, or its overlay was not written; 2 bad input."""
+    status = doc.get("status")
+    if status == "error":
+        return 2
+    if status in ("failed", "not converged"):
+        return 1
+    overlay = doc.get("overlay")
+    return 1 if overlay and overlay.get("error") else 0
 
 
 def report_failure(doc):

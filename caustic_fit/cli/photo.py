@@ -15,7 +15,7 @@ from caustic_fit.photo.calibration import (
     save_camera,
 )
 from caustic_fit.photo.ellipse import check_inside, parse_outline
-from caustic_fit.photo.image import decode, read_photo
+from caustic_fit.photo.image import decode, read_photo, require_contrast
 from caustic_fit.photo.ridges import MIN_LENGTH, RidgeOptions
 from caustic_fit.pipeline.measure import photo_ridges
 from caustic_fit.specs import wall_from_spec
@@ -99,8 +99,10 @@ def run_ridges(args):
     lum = read_photo(args.photo, gamma=args.gamma, camera=camera)
     if ellipse is not None:  # the same line as estimate-source's (photo_ridges checks too)
         check_inside(ellipse, lum.shape, args.photo)
-    if float(lum.max()) - float(lum.min()) <= 0:
-        raise RunError(f"{args.photo}: the photo is uniform: no cup, no caustic")
+    try:
+        require_contrast(lum)
+    except RunError as err:
+        raise RunError(f"{args.photo}: {err}") from None
     if args.no_relative_floor:  # thresholds from the measured noise alone
         options = RidgeOptions(min_length=args.min_length, rel_low=0.0, rel_high=0.0,
                                adapt_noise=False)

@@ -6,14 +6,14 @@ import sys
 from pathlib import Path
 
 from caustic_fit.cli.args import PROG, add_photo_options, check_output, int_at_least, ray_count
-from caustic_fit.cli.batch import BatchProgress, each_photo, progress_bar, report_failure
+from caustic_fit.cli.batch import BatchProgress, each_photo, exit_code, progress_bar, report_failure
 from caustic_fit.cli.photo import outline_arg
 from caustic_fit.errors import InputError, RunError
 from caustic_fit.files import write_atomic, write_json
 from caustic_fit.optics.caustic import MAX_BOUNCES
 from caustic_fit.overlay import draw_fit
 from caustic_fit.photo.calibration import load_camera
-from caustic_fit.photo.image import read_photo
+from caustic_fit.photo.image import read_photo, require_contrast
 from caustic_fit.pipeline import roundtrip
 from caustic_fit.pipeline.batch import (
     CSV_COLUMNS,
@@ -22,6 +22,7 @@ from caustic_fit.pipeline.batch import (
     done_keys,
     estimate_photos,
     expand_photos,
+    overlay_path,
     photo_key,
 )
 from caustic_fit.pipeline.cavity import cavity_doc, estimate_cavity_photo, fit_photos
@@ -40,12 +41,12 @@ def _photo_args(p, pipeline):
     p.add_argument("--pipeline", metavar="TOML",
                    help=f"settings overriding pipelines/{pipeline}.toml")
     p.add_argument("--json", metavar="PATH", help="write the result as JSON ('-': stdout)")
-    p.add_argument("--overlay", metavar="PNG",
-                   help="draw the fit on the photo (with several photos: PNG gets the "
-                   "photo's name before its suffix)")
 
 
 def _batch_args(p):
+    p.add_argument("--overlay", metavar="PNG",
+                   help="draw the fit on the photo (with several photos: PNG gets the "
+                   "photo's name before its suffix)")
     p.add_argument("--photos-from", metavar="LIST",
                    help="also the photos listed in LIST, one path a line (PHOTO may be a folder)")
     p.add_argument("--jsonl", metavar="PATH",
@@ -54,10 +55,11 @@ def _batch_args(p):
                    help="skip the photos whose result is in --jsonl already (same path and "
                    "content)")
     p.add_argument("--csv", metavar="PATH", help="a table with one row per photo ('-': stdout)")
-    p.add_argument("--jobs", type=int_at_least(1, maximum=256), default=1, metavar="N",
-                   help="worker processes (default 1); they share the compilation cache")
-    p.add_argument("--dask", metavar="ADDRESS",
-                   help="send the photos to this Dask scheduler (needs caustic-fit[dask])")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--jobs", type=int_at_least(1, maximum=256), default=1, metavar="N",
+                       help="worker processes (default 1); they share the compilation cache")
+    where.add_argument("--dask", metavar="ADDRESS",
+                       help="send the photos to this Dask scheduler (needs caustic-fit[dask])")
 
 
 def add_commands(sub):
@@ -105,8 +107,7 @@ def add_commands(sub):
 
 def _read(photo, args, camera):
     lum = read_photo(photo, gamma=args.gamma, camera=camera)
-    if float(lum.max()) - float(lum.min()) <= 0:
-        raise RunError("the photo is uniform: no cup, no caustic")
+    require_contrast(lum)
     return lum
 
 
@@ -122,18 +123,25 @@ def _write(args, doc):
         write_json(doc, args.json)
 
 
+def _num(value, spec):
+    """``value`` formatted, or "-" where the fit has no number (null in the JSON)."""
+    return "-" if value is None else format(value, spec)
+
+
 def _summary_line(doc):
     s, f = doc["source"], doc["fit"]
-    where = (f"({s['x']:.3f} +- {s['sigma']['x']:.3f}, {s['y']:.3f} +- {s['sigma']['y']:.3f})"
-             if s["kind"] == "point" else "parallel light")
+    sig = s["sigma"]
+    where = (f"({_num(s['x'], '.3f')} +- {_num(sig['x'], '.3f')}, {_num(s['y'], '.3f')} +- "
+             f"{_num(sig['y'], '.3f')})" if s["kind"] == "point" else "parallel light")
     refl = doc["reflectivity"]
-    r = (f"r = {refl['value']:.3f} +- {refl['sigma']:.3f}" if refl and refl["value"] is not None
+    r = (f"r = {refl['value']:.3f} +- {_num(refl['sigma'], '.3f')}"
+         if refl and refl["value"] is not None
          else f"r: {refl['reason']}" if refl else "r: not measured")
-    return (f"{doc['photo']}: source {where}, from {s['from_deg']:.3f} +- "
-            f"{s['sigma']['from_deg']:.3f} deg, inverse_distance {s['inverse_distance']:.4f} +- "
-            f"{s['sigma']['inverse_distance']:.4f}; {r}; rms "
-            f"{'-' if f['rms_px'] is None else format(f['rms_px'], '.3f')} px "
-            f"over {f['inliers']}/{f['points']} points, {f['message']}")
+    return (f"{doc['photo']}: source {where}, from {_num(s['from_deg'], '.3f')} +- "
+            f"{_num(sig['from_deg'], '.3f')} deg, inverse_distance "
+            f"{_num(s['inverse_distance'], '.4f')} +- {_num(sig['inverse_distance'], '.4f')}; "
+            f"{r}; rms {_num(f['rms_px'], '.3f')} px over {f['inliers']}/{f['points']} points, "
+            f"{f['message']}")
 
 
 def run_estimate_source(args):
@@ -141,17 +149,19 @@ def run_estimate_source(args):
     settings = load_settings("estimate-source", args.pipeline)
     wall_from_spec(args.cavity)  # bad input is refused before any photo is read
     photos = expand_photos(args.photos, args.photos_from)
-    for path in (args.json, args.jsonl, args.csv, args.overlay):
-        check_output(path)
+    _check_outputs(args, photos)
+    cavity = str(Path(args.cavity).resolve()) if Path(args.cavity).is_file() else args.cavity
     outline = outline_arg(args.outline) if args.outline else None
     camera = load_camera(args.camera) if args.camera else None
-    job = EstimateJob(args.cavity, settings, args.bounces, outline, args.gamma, camera,
+    job = EstimateJob(cavity, settings, args.bounces, outline, args.gamma, camera,
                       args.overlay, many=len(photos) > 1)
-    kept = _resumed(args, photos)
+    kept = _resumed(args, photos, job)
     todo = [p for p in photos if p not in kept]
+    results = estimate_photos(todo, job, args.jobs, args.dask)  # refuses a bad --dask now
     new = {}
     with BatchProgress(len(photos), "estimate-source", already=list(kept.values())) as progress:
-        for doc in estimate_photos(todo, job, args.jobs, args.dask):
+        for doc in results:
+            doc["exit_code"] = exit_code(doc)
             if args.jsonl:
                 append_jsonl(args.jsonl, doc)
             new[doc["photo"]] = doc
@@ -161,9 +171,26 @@ def run_estimate_source(args):
     return _batch_outputs(args, docs)
 
 
-def _resumed(args, photos):
-    """The photos' documents already in ``--jsonl`` (with ``--resume``), by photo; without
-    ``--resume`` the file is started anew."""
+def _check_outputs(args, photos):
+    """Every output path usable, at most one on stdout, no two overlays on one file."""
+    for path in (args.json, args.jsonl, args.csv, args.overlay):
+        check_output(path)
+    if args.jsonl == "-":
+        raise InputError("--jsonl -: the records need a file (they are appended and resumed)")
+    if args.json == "-" and args.csv == "-":
+        raise InputError("--json - and --csv -: only one of them can go to stdout")
+    if args.overlay and len(photos) > 1:
+        names = [overlay_path(args.overlay, p, True) for p in photos]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise InputError(f"--overlay: photos of the same name would draw on one file "
+                             f"({twice[0]}); run them as separate batches")
+
+
+def _resumed(args, photos, job):
+    """The photos' documents already in ``--jsonl`` for this job (with ``--resume``), by
+    photo, their failures said again on stderr; without ``--resume`` the file is started
+    anew."""
     if not args.jsonl:
         if args.resume:
             raise InputError("--resume needs --jsonl PATH (the records to resume from)")
@@ -171,11 +198,14 @@ def _resumed(args, photos):
     if not args.resume:
         write_atomic(args.jsonl, lambda f: None)
         return {}
-    done = done_keys(args.jsonl)
-    kept = {p: done[(p, photo_key(p))] for p in photos if (p, photo_key(p)) in done}
+    done = done_keys(args.jsonl, job)
+    keys = {p: photo_key(p) for p in photos}
+    kept = {p: done[(p, keys[p])] for p in photos if (p, keys[p]) in done}
     if kept:
         print(f"{PROG}: resume: {len(kept)} of {len(photos)} photos already done in "
               f"{args.jsonl}", file=sys.stderr)
+    for doc in kept.values():
+        report_failure(doc)
     return kept
 
 
@@ -183,8 +213,8 @@ def _batch_outputs(args, docs):
     """The summary document, the CSV and the summary lines; returns the exit code."""
     many = len(docs) > 1
     if args.json:
-        summary = {"photos": len(docs), "ok": sum(d.get("status") == "ok" for d in docs),
-                   "failed": sum(d.get("exit_code", 0) > 0 for d in docs)}
+        summary = {"photos": len(docs), "ok": sum(d["exit_code"] == 0 for d in docs),
+                   "failed": sum(d["exit_code"] > 0 for d in docs)}
         write_json({"photos": docs, "summary": summary} if many else docs[0], args.json)
     if args.csv:
         write_csv(args.csv, CSV_COLUMNS, [csv_row(d) for d in docs])
@@ -192,7 +222,7 @@ def _batch_outputs(args, docs):
         for doc in docs:
             if "error" not in doc:  # a failed photo has had its line on stderr
                 print(_summary_line(doc))
-    return max(d.get("exit_code", 0) for d in docs)
+    return max(d["exit_code"] for d in docs)
 
 
 def family_arg(text):

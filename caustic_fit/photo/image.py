@@ -21,9 +21,9 @@ import cv2
 import numpy as np
 from jaxtyping import Float
 
-from caustic_fit.errors import InputError
+from caustic_fit.errors import InputError, RunError
 
-__all__ = ["MIN_SIZE", "SUFFIXES", "decode", "read_photo", "to_luminance"]
+__all__ = ["MIN_SIZE", "SUFFIXES", "decode", "read_photo", "require_contrast", "to_luminance"]
 
 SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".webp")
 MIN_SIZE = 16  # px: smaller than this no outline or ridge can be measured
@@ -183,3 +183,13 @@ def read_photo(path: str | os.PathLike, gamma: str | float = "srgb",
     if camera is not None:
         lum = camera.undistort(lum, name=str(path))
     return lum
+
+
+def require_contrast(lum):
+    """Refuse a photo without any contrast: no cup and no caustic can be in it.
+
+    Raises:
+        RunError: the luminance is the same everywhere.
+    """
+    if float(lum.max()) - float(lum.min()) <= 0:
+        raise RunError("the photo is uniform: no cup, no caustic")

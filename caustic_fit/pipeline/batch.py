@@ -12,6 +12,7 @@ is redone).
 import concurrent.futures
 import dataclasses
 import hashlib
+import json
 import math
 import multiprocessing
 import os
@@ -23,14 +24,14 @@ from caustic_fit.errors import InputError, RunError
 from caustic_fit.overlay import draw_fit
 from caustic_fit.photo.calibration import Camera
 from caustic_fit.photo.ellipse import ImageEllipse
-from caustic_fit.photo.image import SUFFIXES, read_photo
+from caustic_fit.photo.image import SUFFIXES, read_photo, require_contrast
 from caustic_fit.pipeline.estimate import estimate_photo
 from caustic_fit.pipeline.settings import Settings
 from caustic_fit.records import read_jsonl
 from caustic_fit.specs import wall_from_spec
 
 __all__ = ["CSV_COLUMNS", "EstimateJob", "csv_row", "done_keys", "estimate_photos",
-           "expand_photos", "overlay_path", "photo_key", "run_photo"]
+           "expand_photos", "job_digest", "overlay_path", "photo_key", "run_photo"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,7 +89,13 @@ def expand_photos(items: Iterable[str], list_file: str | None = None) -> list[st
                 out.append(str(Path(line) if Path(line).is_absolute() else base / line))
     if not out:
         raise InputError("no photo to work on (a folder without image files?)")
-    return list(dict.fromkeys(out))
+    seen, unique = set(), []
+    for path in out:  # a.png and ./a.png are one photo
+        real = os.path.realpath(path)
+        if real not in seen:
+            seen.add(real)
+            unique.append(path)
+    return unique
 
 
 def photo_key(path: str) -> str:
@@ -101,6 +108,18 @@ def photo_key(path: str) -> str:
     except OSError:
         return ""
     return h.hexdigest()[:16]
+
+
+def job_digest(job: EstimateJob) -> str:
+    """16 hex digits that change with everything of ``job`` that changes a result (the
+    cavity, the settings, the bounces, the outline, the transfer curve, the camera), so
+    that a resumed batch redoes its photos when any of them changed."""
+    camera = None if job.camera is None else (job.camera.K.tolist(), job.camera.dist.tolist(),
+                                              list(job.camera.size))
+    outline = None if job.outline is None else job.outline.to_dict()
+    text = json.dumps([job.cavity, dataclasses.asdict(job.settings), job.bounces, outline,
+                       job.gamma, camera], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def overlay_path(template: str, photo: str, many: bool) -> str:
@@ -116,8 +135,7 @@ def _estimate(job, path):
     """The document of one photo that reads; raises the library's errors."""
     wall = wall_from_spec(job.cavity)
     lum = read_photo(path, gamma=job.gamma, camera=job.camera)
-    if float(lum.max()) - float(lum.min()) <= 0:
-        raise RunError("the photo is uniform: no cup, no caustic")
+    require_contrast(lum)
     pf = estimate_photo(lum, wall, job.settings, job.bounces, job.outline, path,
                         camera=job.camera)
     doc = dict(pf.doc)
@@ -126,60 +144,58 @@ def _estimate(job, path):
         try:
             draw_fit(target, pf)
             doc["overlay"] = {"path": target, "error": None}
-        except (OSError, RunError) as err:  # the fit is kept: only the picture failed
+        except Exception as err:  # the fit is kept: only the picture failed
             doc["overlay"] = {"path": target,
                               "error": getattr(err, "strerror", None) or str(err)}
     return doc
 
 
-def _failure(path, err):
-    """(exit code, status, reason) of a photo's failure."""
+def _failure(err):
+    """(status, reason) of a photo's failure: "error" for bad input, else "failed"."""
     if isinstance(err, InputError):
-        return 2, "error", str(err)
+        return "error", str(err)
     if isinstance(err, RunError):
-        return 1, "failed", str(err)
+        return "failed", str(err)
     if isinstance(err, OSError):
-        return 2, "error", err.strerror or str(err)
-    return 1, "failed", f"internal error: {type(err).__name__}: {err}"
+        return "error", err.strerror or str(err)
+    return "failed", f"internal error: {type(err).__name__}: {err}"
 
 
-def run_photo(job: EstimateJob, path: str) -> dict:
+def run_photo(job: EstimateJob, path: str, photo: str | None = None) -> dict:
     """estimate-source on one photo file, never raising.
 
+    Arguments:
+        job: what the batch's photos share. path: the file. photo: its name in the
+            document (default ``path``; a worker elsewhere gets an absolute path).
+
     Returns:
-        The photo's JSON document (see the README) with "photo" (the path as given),
-        "key" (``photo_key``), "status" ("ok", "not converged", "failed" for work that
-        failed, "error" for bad input), "exit_code" (0, 1 or 2) and, where it failed,
-        "error" (the reason) and "error_type" (the exception's type). An overlay that
-        could not be written is reported in "overlay" and makes the exit code 1; the fit
-        is kept.
+        The photo's JSON document (see the README) with "photo", "key" (``photo_key``),
+        "job" (``job_digest``) and "status": "ok", "not converged", "failed" (the work
+        failed) or "error" (bad input); where it failed, "error" (the reason) and
+        "error_type" (the exception's class). An overlay that could not be written is
+        reported in "overlay" and the fit kept.
     """
-    key = photo_key(path)
+    photo = str(path) if photo is None else photo
+    head = {"photo": photo, "key": photo_key(path), "job": job_digest(job)}
     try:
         configure()  # in a worker process: float64 and the shared compile cache
         doc = _estimate(job, path)
     except Exception as err:  # one photo never stops a batch, whatever went wrong
-        code, status, reason = _failure(path, err)
-        return {"photo": str(path), "key": key, "status": status, "exit_code": code,
-                "error": reason, "error_type": type(err).__name__}
-    converged = bool(doc["fit"]["converged"])
-    overlay_failed = bool(doc.get("overlay") and doc["overlay"]["error"])
-    doc.update(key=key, status="ok" if converged else "not converged",
-               exit_code=0 if converged and not overlay_failed else 1)
-    return doc
+        status, reason = _failure(err)
+        return {**head, "status": status, "error": reason, "error_type": type(err).__name__}
+    status = "ok" if doc["fit"]["converged"] else "not converged"
+    return {**doc, **head, "status": status}
 
 
-def done_keys(jsonl: str | os.PathLike) -> dict[tuple[str, str], dict]:
-    """The documents already in a batch's JSON Lines file, keyed by (photo, key). Left
-    out: a truncated last line (a batch killed while writing it), and a photo that failed
-    by an internal error (out of memory, a bug), which a rerun tries again."""
+def done_keys(jsonl: str | os.PathLike, job: EstimateJob) -> dict[tuple[str, str], dict]:
+    """The documents already in a batch's JSON Lines file for ``job``, keyed by (photo,
+    key). Left out: a truncated line (a batch killed while writing it), a record of other
+    settings (``job_digest``), and a photo that failed by an internal error (out of
+    memory, a bug), which a rerun tries again."""
+    digest = job_digest(job)
     return {(d.get("photo"), d.get("key")): d for d in read_jsonl(jsonl)
-            if isinstance(d, dict) and d.get("key")
+            if isinstance(d, dict) and d.get("key") and d.get("job") == digest
             and not str(d.get("error", "")).startswith("internal error")}
-
-
-def _start_worker():
-    configure()
 
 
 def estimate_photos(paths: Iterable[str], job: EstimateJob, jobs: int = 1,
@@ -192,37 +208,59 @@ def estimate_photos(paths: Iterable[str], job: EstimateJob, jobs: int = 1,
         dask: the address of a Dask distributed scheduler to send the photos to
             (``tcp://host:8786``), or None.
 
+    Returns:
+        An iterator of documents, one per photo. A worker process that dies (killed for
+        memory) gives its photos documents of status "failed" ("internal error").
+
     Raises:
-        InputError: ``dask`` given but the distributed package is not installed, or the
-            scheduler cannot be reached.
+        InputError: at once, before any photo, where ``dask`` is given but the
+            distributed package is not installed or the scheduler cannot be reached.
     """
     paths = list(paths)
     if dask is not None:
-        yield from _on_dask(paths, job, dask)
-    elif jobs > 1 and len(paths) > 1:
-        context = multiprocessing.get_context("spawn")  # a forked JAX runtime deadlocks
-        with concurrent.futures.ProcessPoolExecutor(min(jobs, len(paths)), context,
-                                                    initializer=_start_worker) as pool:
-            futures = [pool.submit(run_photo, job, p) for p in paths]
-            for future in concurrent.futures.as_completed(futures):
-                yield future.result()
-    else:
-        for p in paths:
-            yield run_photo(job, p)
+        return _on_dask(_connect(dask), paths, job)
+    if jobs > 1 and len(paths) > 1:
+        return _in_processes(paths, job, min(jobs, len(paths)))
+    return (run_photo(job, p) for p in paths)
 
 
-def _on_dask(paths, job, address):
+def _in_processes(paths, job, workers):
+    # spawn: a forked JAX runtime deadlocks
+    pool = concurrent.futures.ProcessPoolExecutor(workers, multiprocessing.get_context("spawn"))
     try:
-        from distributed import Client, as_completed  # optional: caustic-fit[dask]
+        futures = {pool.submit(run_photo, job, p): p for p in paths}
+        for future in concurrent.futures.as_completed(futures):
+            try:
+                yield future.result()
+            except concurrent.futures.process.BrokenProcessPool as err:
+                yield {"photo": futures[future], "key": photo_key(futures[future]),
+                       "job": job_digest(job), "status": "failed",
+                       "error": f"internal error: {type(err).__name__}: a worker process "
+                       "died (out of memory?)", "error_type": type(err).__name__}
+    finally:  # an interrupted batch does not wait for the photos it will never read
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _connect(address):
+    try:
+        from distributed import Client  # optional: caustic-fit[dask]
     except ImportError:
         raise InputError("a Dask scheduler needs the distributed package: "
                          "pip install 'caustic-fit[dask]'") from None
     try:
-        client = Client(address, timeout="10s")
-    except (OSError, TimeoutError) as err:
+        return Client(address, timeout="10s")
+    except (OSError, TimeoutError, ValueError) as err:
         raise InputError(f"Dask scheduler {address}: cannot connect ({err})") from None
+
+
+def _on_dask(client, paths, job):
+    from distributed import as_completed
+
     with client:
-        futures = client.map(run_photo, [job] * len(paths), paths, pure=False)
+        shared = client.scatter(job, broadcast=True)
+        # absolute paths: the workers may run in other folders (the names stay as given)
+        futures = client.map(run_photo, [shared] * len(paths),
+                             [os.path.abspath(p) for p in paths], paths, pure=False)
         for future in as_completed(futures):
             yield future.result()
 

@@ -153,6 +153,13 @@ def _read(path, where):
 
 def _value(kind, value, where):
     """``value`` as the field's type ``kind``, or InputError naming ``where``."""
+    try:
+        return _typed(kind, value, where)
+    except OverflowError:  # an integer of hundreds of digits for a float
+        raise InputError(f"{where} must be finite, got a number too large") from None
+
+
+def _typed(kind, value, where):
     if kind is bool:
         ok = isinstance(value, bool)
     elif kind is int:
