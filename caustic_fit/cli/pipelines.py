@@ -14,7 +14,7 @@ from caustic_fit.optics.caustic import MAX_BOUNCES
 from caustic_fit.overlay import draw_fit
 from caustic_fit.photo.calibration import load_camera
 from caustic_fit.photo.image import read_photo, require_contrast
-from caustic_fit.pipeline import roundtrip
+from caustic_fit.pipeline import population, roundtrip
 from caustic_fit.pipeline.batch import (
     CSV_COLUMNS,
     EstimateJob,
@@ -86,7 +86,13 @@ def add_commands(sub):
         "roundtrip", help="render scenes with known parameters, estimate, compare",
         description="Render each scene, run estimate-source on the render and print true "
         "against estimated values, with the errors in units of the reported sigma.")
-    p.add_argument("scenes", nargs="+", metavar="SCENE", help="scene TOML files or names")
+    p.add_argument("scenes", nargs="*", metavar="SCENE", help="scene TOML files or names")
+    p.add_argument("--random", type=int_at_least(1), metavar="N",
+                   help="N scenes drawn at random from wide ranges (pipeline/population.py) "
+                   "instead of named ones")
+    p.add_argument("--seed", type=int_at_least(0), default=0, metavar="S",
+                   help="the population's seed (default 0): the same N and S give the same "
+                   "scenes anywhere")
     p.add_argument("--repeats", type=int_at_least(1), default=1, metavar="N",
                    help="renders per scene with different noise seeds (default 1)")
     p.add_argument("--rays", type=ray_count, metavar="N",
@@ -277,6 +283,10 @@ def run_roundtrip(args):
     """``caustic-fit roundtrip``; returns the exit code."""
     check_output(args.json)
     settings = load_settings("roundtrip", args.pipeline)
+    if args.random:
+        return _run_population(args, settings)
+    if not args.scenes:
+        raise InputError("roundtrip needs SCENE names or files, or --random N")
     total = len(args.scenes) * args.repeats
     with progress_bar(total, "roundtrip") as bar:
         task = bar.add_task("", total=total)
@@ -286,6 +296,22 @@ def run_roundtrip(args):
     if args.json != "-":
         print(roundtrip.table(rows))
     return 0 if all(r.get("converged") for r in rows) else 1
+
+
+def _run_population(args, settings):
+    """``roundtrip --random N``: exit 1 where any scene is wrong."""
+    if args.scenes:
+        raise InputError("roundtrip: give SCENE names or --random N, not both")
+    with progress_bar(args.random, "roundtrip") as bar:
+        task = bar.add_task("", total=args.random)
+        rows = population.run_population(
+            args.random, args.seed, settings,
+            done=lambda label: bar.update(task, advance=1, description=label))
+    summary = population.summarize(rows)
+    _write(args, {"scenes": rows, "summary": summary})
+    if args.json != "-":
+        print(population.table(summary))
+    return 1 if summary["all"]["wrong"] else 0
 
 
 def run_demo(args):

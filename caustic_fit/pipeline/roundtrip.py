@@ -19,7 +19,7 @@ from caustic_fit.pipeline.estimate import estimate_photo
 from caustic_fit.pipeline.measure import px_per_unit
 from caustic_fit.render import load_scene, render, scene_path, write_image
 
-__all__ = ["angle_error", "one", "run", "scene_file", "table", "truth_of"]
+__all__ = ["angle_error", "one", "run", "scene_file", "table", "trip", "truth_of"]
 
 
 def scene_file(name):
@@ -37,7 +37,7 @@ def truth_of(scene):
 
 
 def one(path, settings, seed=None, rays=None, photo=None, keep=False):
-    """Render ``path``'s scene, estimate its source, compare.
+    """Render ``path``'s scene, estimate its source, compare (``trip``).
 
     Arguments:
         path: the scene TOML. settings: ``pipeline.load_settings("roundtrip")``.
@@ -47,18 +47,35 @@ def one(path, settings, seed=None, rays=None, photo=None, keep=False):
     Returns:
         the row (a dict; see ``table``), and the ``PhotoFit`` when ``keep``.
     """
-    scene = load_scene(path)
+    return trip(load_scene(path), Path(path).stem, settings, seed, rays, photo, keep,
+                name=str(path))
+
+
+def trip(scene, label, settings, seed=None, rays=None, photo=None, keep=False, *, name=None,
+         camera=None):
+    """Render a parsed ``Scene``, estimate its source from the file, compare.
+
+    Arguments:
+        scene: a ``render.Scene``. label: the row's "scene". settings, seed, rays, photo,
+            keep: as ``one``. name: the photo's name in the document (default ``label``).
+        camera: the ``Camera`` the photo is read and mapped with (a calibrated oblique
+            view), or None.
+
+    Returns:
+        as ``one``.
+    """
     started = time.perf_counter()
     shot = render(scene, rays=rays, seed=seed)
     rendered = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         file = Path(photo) if photo is not None else Path(tmp) / "render.png"
         write_image(file, shot.image, scene)
-        lum = read_photo(file, gamma=scene.sensor["gamma"])
-    row = {"scene": Path(path).stem, "seed": shot.seed, "truth": truth_of(scene),
+        lum = read_photo(file, gamma=scene.sensor["gamma"], camera=camera)
+    row = {"scene": label, "seed": shot.seed, "truth": truth_of(scene),
            "render_s": rendered - started}
     try:
-        pf = estimate_photo(lum, scene.wall, settings, scene.bounces, photo=path)
+        pf = estimate_photo(lum, scene.wall, settings, scene.bounces, photo=name or label,
+                            camera=camera)
     except (RunError, InputError) as err:
         row.update(converged=False, error=str(err))
         return (row, None) if keep else row
@@ -66,7 +83,8 @@ def one(path, settings, seed=None, rays=None, photo=None, keep=False):
     doc = pf.doc
     row.update(converged=doc["fit"]["converged"], message=doc["fit"]["message"],
                source=doc["source"], reflectivity=doc["reflectivity"],
-               rms_px=doc["fit"]["rms_px"], px_per_mm=px_per_unit(pf.plane_map))
+               rms_px=doc["fit"]["rms_px"], px_per_mm=px_per_unit(pf.plane_map),
+               alternatives=doc["fit"]["alternatives"])
     t, s = row["truth"], doc["source"]
     if t["xy"] is not None and s["x"] is not None:
         miss = math.hypot(s["x"] - t["xy"][0], s["y"] - t["xy"][1])
