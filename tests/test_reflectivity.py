@@ -131,3 +131,20 @@ def test_focusing_factor_is_parametrisation_free_and_matches_a_circle():
         ok = ds > 1e-3
         assert np.median(np.abs(dl[ok] / ds[ok] - 1)) < 0.02
     assert lamp_weight(np.array([30.0]), 30.0)[0] == pytest.approx(30 * 30 / (1800 ** 1.5))
+
+
+def test_a_second_order_brighter_than_any_wall_allows_gives_no_number():
+    """The second order's light doubled (the two-order render less the one-order render
+    of the same rays is the second order's light alone): the ratio says r near 1.7, and
+    no wall reflects more than all the light, so the estimate is None with the reason,
+    never a number above 1."""
+    two = render.render(make_scene(0.9, bounces=2, rays=10_000_000))
+    one = render.render(make_scene(0.9, bounces=1, rays=10_000_000))
+    lum = (one.radiance + 2.0 * (two.radiance - one.radiance)).astype(np.float32)
+    scene = make_scene(0.9)
+    cam = scene.camera
+    out = estimate_reflectivity(lum, lambda xy: np.asarray(cam.project(jnp.asarray(xy))),
+                                scene.wall, scene.source, 2)
+    no_nan(out)
+    assert out.value is None and out.sigma is None
+    assert "> 1, which no wall reflects" in out.reason

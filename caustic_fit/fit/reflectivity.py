@@ -993,7 +993,8 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, options=Reflecti
         has fewer than two orders, when no caustic point can be measured, or when fewer
         than two bounce orders are visible (``bounces_used`` then lists those that are);
         a value with sigma None and the reason when there are too few blocks for the
-        jackknife. Never NaN.
+        jackknife; value None with the reason when the estimate is above 1 (no wall
+        reflects more than all the light). Never NaN.
     """
     o = options
     lum = np.ascontiguousarray(np.asarray(lum, np.float32))
@@ -1050,6 +1051,14 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, options=Reflecti
         return ReflectivityEstimate(reason="the fit did not give a finite reflectivity",
                                     psf_sigma_px=psf, points=details)
     sigma = sigma if sigma is not None and np.isfinite(sigma) else None
+    if r_est > 1:
+        # No wall reflects more than all the light: the orders' brightness is not the
+        # model's (saturation, glints, light the model does not have), so no number.
+        spread = "" if sigma is None else f" +- {sigma:.2f}"
+        return ReflectivityEstimate(
+            bounces_used=[k + 1 for k in vis], psf_sigma_px=psf, points=details,
+            reason=f"the bounce orders' brightness gives r = {r_est:.2f}{spread} > 1, which "
+            "no wall reflects (saturated or unmodelled light?)")
     return ReflectivityEstimate(
         value=float(r_est), sigma=sigma, bounces_used=[k + 1 for k in vis],
         reason=None if sigma is not None else "too few blocks of caustic for a jackknife sigma",
