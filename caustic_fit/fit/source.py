@@ -184,7 +184,9 @@ class SourceFit:
         sigma: ``SourceParams`` of standard deviations (0 where held).
         converged, message: the verdict; the message is "" when converged.
         cost, start_cost: at the end and at the grid start (both with the final priors).
-        alternatives: other solved starts within 1% of the best cost whose source differs.
+        alternatives: (SourceParams, cost ratio) of the other solved starts whose cost is
+            within 1% of the best start's (the ratio of the two, both from the loose
+            solves) and whose inverse_distance differs by more than 0.02.
         steps: LM steps over both passes.
         noise: the robust residual scale of the points, length units.
         covariance: in the order of ``ravel_pytree(params)``.
@@ -268,8 +270,9 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
         # No lamp or sun sends converging light; within its sigma of 0 it is parallel light.
         converged, message = False, (f"the fitted light converges (inverse_distance {q:.4f} "
                                      f"+- {sq:.4f} < 0): no lamp or sun fits the ridges")
-    close = [normalized(solved[i]["value"]) for i in range(len(solved)) if i != best
-             and cost[i] <= 1.01 * cost[best]
+    close = [(normalized(solved[i]["value"]), float(cost[i] / cost[best]))
+             for i in range(len(solved))
+             if i != best and cost[i] <= 1.01 * cost[best]
              and abs(float(solved[i]["value"].inverse_distance - params.inverse_distance)) > 0.02]
     return SourceFit(
         params=normalized(params), sigma=sigma, converged=converged, message=message,

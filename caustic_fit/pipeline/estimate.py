@@ -146,8 +146,9 @@ def photo_doc(photo, m, wall, res, bounces, d, inlier, tau, refl):
                 "cost": res.cost, "start_cost": res.start_cost, "steps": res.steps,
                 "frame": _frame_doc(res.params, res.problem),
                 "alternatives": [{"from_deg": math.degrees(float(a.from_angle)),
-                                  "inverse_distance": float(a.inverse_distance)}
-                                 for a in res.alternatives],
+                                  "inverse_distance": float(a.inverse_distance),
+                                  "cost_ratio": c}
+                                 for a, c in res.alternatives],
                 "message": res.message or "converged"},
     })
 
