@@ -59,7 +59,10 @@ print(json.dumps(sorted(out, reverse=True)))
 
 
 def main():
+    import caustic_fit
     from caustic_fit import render
+
+    caustic_fit.configure()  # the render of the photo is float64 as everywhere else
 
     scene = render.load_scene(render.scene_path("demo"))
     with tempfile.TemporaryDirectory() as tmp:

@@ -21,6 +21,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
+from caustic_fit.config import require_x64
 from caustic_fit.render.sensor import expose
 from caustic_fit.render.shading import rim_glints, shade
 from caustic_fit.render.tracer import trace_floor
@@ -61,7 +62,13 @@ def render(scene, rays=None, seed=None, progress=False):
 
     Returns:
         A ``Render``.
+
+    Raises:
+        RuntimeError: JAX runs in float32 (call ``caustic_fit.configure()`` first): the
+            camera and wall geometry are float64, and a render is a function of (scene,
+            rays, seed) only with them.
     """
+    require_x64("render")
     rays = scene.rays if rays is None else int(rays)
     seed = scene.seed if seed is None else int(seed)
     scene = scene.replace(rays=rays, seed=seed)
