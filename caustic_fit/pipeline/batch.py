@@ -19,8 +19,6 @@ import os
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-import cv2
-
 from caustic_fit.config import configure
 from caustic_fit.errors import InputError, RunError
 from caustic_fit.overlay import draw_fit
@@ -33,8 +31,7 @@ from caustic_fit.records import read_jsonl
 from caustic_fit.specs import wall_from_spec
 
 __all__ = ["CSV_COLUMNS", "EstimateJob", "csv_row", "done_keys", "estimate_photos",
-           "expand_photos", "job_digest", "overlay_path", "photo_key", "run_photo",
-           "WORKER_ENVIRONMENT"]
+           "expand_photos", "job_digest", "overlay_path", "photo_key", "run_photo"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,23 +224,9 @@ def estimate_photos(paths: Iterable[str], job: EstimateJob, jobs: int = 1,
     return (run_photo(job, p) for p in paths)
 
 
-# Each worker process one thread of BLAS, OpenMP and OpenCV, and one XLA device: with as
-# many workers as cores, threads of their own would only fight over the cores (what Dask's
-# nanny does for its workers too).
-WORKER_ENVIRONMENT = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-                      "OPENBLAS_NUM_THREADS": "1", "CAUSTIC_FIT_CPU_DEVICES": "1"}
-
-
-def _start_worker():
-    cv2.setNumThreads(1)
-
-
 def _in_processes(paths, job, workers):
-    saved = {k: os.environ.get(k) for k in WORKER_ENVIRONMENT}
-    os.environ.update(WORKER_ENVIRONMENT)  # inherited by the workers as they spawn
     # spawn: a forked JAX runtime deadlocks
-    pool = concurrent.futures.ProcessPoolExecutor(workers, multiprocessing.get_context("spawn"),
-                                                  initializer=_start_worker)
+    pool = concurrent.futures.ProcessPoolExecutor(workers, multiprocessing.get_context("spawn"))
     try:
         futures = {pool.submit(run_photo, job, p): p for p in paths}
         for future in concurrent.futures.as_completed(futures):
@@ -256,11 +239,6 @@ def _in_processes(paths, job, workers):
                        "died (out of memory?)", "error_type": type(err).__name__}
     finally:  # an interrupted batch does not wait for the photos it will never read
         pool.shutdown(wait=True, cancel_futures=True)
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def _connect(address):
