@@ -71,25 +71,6 @@ SECTORS = 72
 NO_OUTLINE = "no outline of a cup floor or liquid surface found ({}); give it by hand"
 
 
-def _conic_params(C):
-    """General conic (A..F) -> ImageEllipse or None when it is no real ellipse."""
-    A, B, Cc, D, E, F = C
-    den = B * B - 4 * A * Cc
-    if den >= 0:
-        return None
-    u0 = (2 * Cc * D - B * E) / den
-    v0 = (2 * A * E - B * D) / den
-    M = np.array([[A, B / 2], [B / 2, Cc]])
-    val = A * u0 * u0 + B * u0 * v0 + Cc * v0 * v0 + D * u0 + E * v0 + F
-    w, V = np.linalg.eigh(M)
-    if val == 0 or np.any(-val / w <= 0):
-        return None
-    ax = np.sqrt(-val / w)  # semi-axes along eigenvectors
-    k = int(np.argmax(ax))
-    ang = math.degrees(math.atan2(V[1, k], V[0, k]))
-    return ImageEllipse.make((u0, v0), (ax[k], ax[1 - k]), ang)
-
-
 def _edges(lum, sigma=1.5, noise_k=6.0):
     """Canny edges of a luminance image: (k, 2) pixel coords, (k, 2) unit gradients and
     (k,) labels of the connected edge chains (8-connected) they belong to.
