@@ -5,7 +5,14 @@ import math
 import sys
 from pathlib import Path
 
-from caustic_fit.cli.args import PROG, add_photo_options, check_output, int_at_least, ray_count
+from caustic_fit.cli.args import (
+    PROG,
+    add_photo_options,
+    check_output,
+    float_at_least,
+    int_at_least,
+    ray_count,
+)
 from caustic_fit.cli.batch import BatchProgress, each_photo, exit_code, progress_bar, report_failure
 from caustic_fit.cli.photo import outline_arg
 from caustic_fit.errors import InputError, RunError
@@ -71,6 +78,10 @@ def add_commands(sub):
         "orders are visible.")
     _photo_args(p, "estimate-source")
     _batch_args(p)
+    p.add_argument("--rim-height", type=float_at_least(0, above=True), metavar="H",
+                   help="the rim's height above the floor or liquid surface, in the cavity's "
+                   "unit: the light's shadow is then reported as the sun's elevation or the "
+                   "lamp's height")
     p.set_defaults(func=run_estimate_source)
 
     p = sub.add_parser(
@@ -160,7 +171,7 @@ def run_estimate_source(args):
     outline = outline_arg(args.outline) if args.outline else None
     camera = load_camera(args.camera) if args.camera else None
     job = EstimateJob(cavity, settings, args.bounces, outline, args.gamma, camera,
-                      args.overlay, many=len(photos) > 1)
+                      args.overlay, many=len(photos) > 1, rim_height=args.rim_height)
     kept = _resumed(args, photos, job)
     todo = [p for p in photos if p not in kept]
     results = estimate_photos(todo, job, args.jobs, args.dask)  # refuses a bad --dask now

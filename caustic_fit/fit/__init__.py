@@ -18,10 +18,11 @@ from caustic_fit.fit.source import (
                                           SourceFitOptions,
                                           correlation_factor,
                                           fit_source,
+                                          shadow_grid,
                                           start_grid,
 )
 
 __all__ = ["CavityFit", "CavityFitOptions", "FitProblem", "ReflectivityEstimate",
            "ReflectivityOptions", "SourceFit", "SourceFitOptions", "SourceParams",
            "correlation_factor", "estimate_reflectivity", "fit_cavity", "fit_source",
-           "make_problem", "start_grid"]
+           "make_problem", "shadow_grid", "start_grid"]

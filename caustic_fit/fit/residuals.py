@@ -18,12 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from caustic_fit.optics.caustic import caustics, theta_grid
+from caustic_fit.optics.lit import lit_weight, window
 from caustic_fit.optics.numerics import dot, perp, safe_div, safe_sqrt
 from caustic_fit.optics.source import Source
 from caustic_fit.optics.wall import Circle
 
-__all__ = ["FRAME_FREE", "FitProblem", "SourceParams", "cauchy", "data_rows", "distances",
-           "make_problem", "noise_scale", "prior_rows", "residuals"]
+__all__ = ["FRAME_FREE", "UNLIT_COST", "FitProblem", "SourceParams", "cauchy", "data_rows",
+           "distances", "lit_weights", "make_problem", "nearest_orders", "noise_scale",
+           "prior_rows", "residuals", "shadow_costs"]
 
 # Frame flags (shift x, shift y, rotation, log scale): 1 free, 0 held.
 FRAME_FREE = (1.0, 1.0, 1.0, 1.0)
@@ -38,6 +40,9 @@ class SourceParams(eqx.Module):
         shift: (2,) where the model's origin lies in the data's frame.
         rotation: () rotation of the model in the data's frame.
         log_scale: () log of the model's scale in the data's frame.
+        log_shadow: () log of the light's shadow p (``caustic_fit.optics.lit``): which
+            part of each bounce's caustic reaches the plane in 3D. Used only by a
+            problem with ``shadowed``.
     """
 
     from_angle: jax.Array
@@ -45,6 +50,7 @@ class SourceParams(eqx.Module):
     shift: jax.Array
     rotation: jax.Array
     log_scale: jax.Array
+    log_shadow: jax.Array
 
     def source(self, wall):
         return Source.polar(self.from_angle, self.inverse_distance, wall)
@@ -81,6 +87,9 @@ class FitProblem(eqx.Module):
             so that s^2 (J^T J)^-1 gives them their own variance.
         frame_free: (4,) FRAME_FREE flags (a circle holds the rotation).
         bounces: number of bounces in the model (static).
+        shadowed: whether the model draws only what the light's 3D window lets reach
+            the plane (``caustic_fit.optics.lit``, with ``SourceParams.log_shadow``) or,
+            as a plane seen with every order fully lit, all of it (static).
     """
 
     wall: eqx.Module
@@ -93,6 +102,7 @@ class FitProblem(eqx.Module):
     noise: jax.Array
     frame_free: jax.Array
     bounces: int = eqx.field(static=True)
+    shadowed: bool = eqx.field(static=True, default=False)
 
 
 def cauchy(r, c):
@@ -100,17 +110,39 @@ def cauchy(r, c):
     return jnp.sign(r) * c * safe_sqrt(jnp.log1p((r / c) ** 2))
 
 
-def _curve(params, problem, wall, theta1):
-    """The model caustics on ``theta1``, their points moved into the data's frame."""
-    model = caustics(wall, params.source(wall), theta1, problem.bounces)
+def _curve(params, problem, wall, theta1, margin=0.0):
+    """The model caustics on ``theta1``, their points moved into the data's frame, and
+    (N, M) the lit weight of each point (``lit_weights``; 1 unless ``shadowed``)."""
+    source = params.source(wall)
+    model = caustics(wall, source, theta1, problem.bounces)
+    weight = lit_weights(params, problem, model, wall, margin) if problem.shadowed else 1.0
     return eqx.tree_at(lambda c: c.points, model,
-                       params.to_data_frame(model.points, problem.frame_free))
+                       params.to_data_frame(model.points, problem.frame_free)), weight
+
+
+def lit_weights(params, problem, model, wall=None, margin=0.0):
+    """(N, M) the smooth lit weight (``caustic_fit.optics.lit``) of the samples of
+    ``model``, a ``Caustic`` of ``params``' source, at its shadow: differentiable in the
+    source and the shadow, its edges two noise widths of path wide (and moved outwards
+    by ``margin`` noise widths)."""
+    wall = problem.wall if wall is None else wall
+    width = 2 * jax.lax.stop_gradient(problem.noise)
+    return lit_weight(window(wall, params.source(wall), model), jnp.exp(params.log_shadow),
+                      width, margin * width)
+
+
+# A ridge point is charged for lying on an unlit part of the caustic only this many edge
+# widths beyond the window's end: a point at the edge itself is lit, its foot's path
+# uncertain by a few noise widths (more where the path runs fast along the caustic).
+POINT_MARGIN = 3.0
 
 
 def distances(params, problem, wall=None, euclid=0.0):
-    """Signed distances (P,) of the ridge points to the nearest drawn model caustic, and the
+    """Signed distances (P,) of the ridge points to the nearest drawn model caustic, the
     coverage gaps (N M,): for each drawn model sample, how far its nearest ridge point is
-    beyond the dead zone of 3 noise widths (0 where it is not drawn).
+    beyond the dead zone of 3 noise widths (0 where it is not drawn; times its lit weight
+    where ``shadowed``), and (P,) each point's unlit weight (1 - the lit weight of its
+    foot on the curve; 0 unless ``shadowed``).
 
     The distance is the projection on the model curve's normal at the refined foot point;
     with ``euclid`` 1 (a traced 0/1 is allowed) it is unsigned and Euclidean instead: to the
@@ -124,7 +156,7 @@ def distances(params, problem, wall=None, euclid=0.0):
     """
     wall = problem.wall if wall is None else wall
     points = problem.points
-    model = _curve(params, problem, wall, problem.theta1)
+    model, lit = _curve(params, problem, wall, problem.theta1)
     n, m = model.drawn.shape
     samples = jax.lax.stop_gradient(model.points).reshape(-1, 2)
     drawn = model.drawn.reshape(-1)
@@ -134,30 +166,36 @@ def distances(params, problem, wall=None, euclid=0.0):
     gap2 = ((points[:, :1] - samples[None, :, 0]) ** 2 + (points[:, 1:] - samples[None, :, 1]) ** 2
             + jnp.where(drawn, 0.0, jnp.inf)[None]
             + jnp.where(problem.weight > 0, 0.0, jnp.inf)[:, None])
-    nearest = jnp.argmin(gap2, axis=1)
     closest = jnp.argmin(gap2, axis=0)
-    k, j = nearest // m, nearest % m
-    # The tangent from the neighbouring samples of the same bounce (one-sided at the ends
-    # of a drawn run); held fixed: it only chooses the foot point and the normal.
     step = 2 * jnp.pi / m
     grid = samples.reshape(n, m, 2)
     ok = model.drawn
+    lit_now = jax.lax.stop_gradient(lit) if problem.shadowed else None
+    nearest, t0 = _nearest_segment(points, grid, ok, problem, lit_now)
+    k, j = nearest // m, nearest % m
+    # The tangent from the neighbouring samples of the same bounce (one-sided at the ends
+    # of a drawn run): it sets the normal (a chord: steadier near a cusp than the
+    # curve's own tangent, which vanishes there); a sample with no drawn neighbour has
+    # none, and its distance is the Euclidean one.
     ahead, behind = (j + 1) % m, (j - 1) % m
     fwd = jnp.where(ok[k, ahead][:, None], grid[k, ahead], grid[k, j])
     bwd = jnp.where(ok[k, behind][:, None], grid[k, behind], grid[k, j])
     span = (ok[k, ahead].astype(float) + ok[k, behind]) * step
     tangent = safe_div(fwd - bwd, span[:, None])
     foot = grid[k, j]
-    dtheta = safe_div(dot(points - foot, tangent), dot(tangent, tangent))
-    theta_star = jax.lax.stop_gradient(problem.theta1[j] + jnp.clip(dtheta, -step, step))
-    exact = _curve(params, problem, wall, theta_star)
+    theta_star = jax.lax.stop_gradient(problem.theta1[j] + t0 * step)
+    theta_star = _second_step(params, problem, wall, k, theta_star, step)
+    exact, lit_exact = _curve(params, problem, wall, theta_star, POINT_MARGIN)
     rows = jnp.arange(points.shape[0])
     refined = exact.points[k, rows]
     use = exact.drawn[k, rows]
     normal = jax.lax.stop_gradient(perp(tangent))
-    normal = safe_div(normal, jnp.sqrt(dot(normal, normal))[:, None])
+    normal = safe_div(normal, safe_sqrt(dot(normal, normal))[:, None])
     base = jnp.where(use[:, None], refined, model.points[k, j])
     distance = dot(points - base, normal)
+    # A drawn sample with no drawn neighbour has no tangent, hence no normal: the distance
+    # to it is the Euclidean one (else it would be 0).
+    distance = jnp.where(span > 0, distance, safe_sqrt(dot(points - foot, points - foot)))
     if not (isinstance(euclid, float) and euclid == 0.0):
         # The nearer of the refined point and the sample: a step that overshoots (a cusp,
         # where the tangent vanishes) never lengthens the distance.
@@ -167,7 +205,64 @@ def distances(params, problem, wall=None, euclid=0.0):
     distance = jnp.where(jnp.any(drawn), distance, 10 * problem.robust_scale)
     gap = safe_sqrt(jnp.sum((model.points.reshape(-1, 2) - points[closest]) ** 2, axis=-1))
     coverage = jnp.where(drawn, jnp.maximum(gap - 3 * problem.noise, 0.0), 0.0)
-    return distance * problem.weight, coverage
+    if not problem.shadowed:
+        return distance * problem.weight, coverage, jnp.zeros_like(distance)
+    # The light's 3D window: a lit sample with no ridge point near it costs coverage, a
+    # ridge point on an unlit part of the caustic costs its unlit weight (at its refined
+    # foot). The nearest search itself ignores the window, so a point near a window's
+    # edge is measured to the curve going on, and the cost is smooth in the shadow.
+    unlit = 1.0 - jnp.where(use, lit_exact[k, rows], lit[k, j])
+    return distance * problem.weight, coverage * lit.reshape(-1), unlit * problem.weight
+
+
+def _nearest_segment(points, grid, ok, problem, lit):
+    """For each point, the model segment (between a drawn sample and the next drawn one
+    of its bounce) nearest to it: (P,) the flat index of the segment's first sample and
+    (P,) the fraction along it of the point's projection (0 at a run's last sample).
+
+    Segments, not samples: a higher order's caustic runs fast along theta1, its samples
+    lie millimetres apart, and where two branches cross, the nearest *sample* is often
+    on the wrong one. With ``lit`` (N, M) (a shadowed problem) a point's cost counts the
+    unlit weight at its foot, so a point on a lit branch where an unlit one crosses it
+    goes to the lit one. One (P, S) expression per component, fused with its argmin.
+    """
+    n, m, _ = grid.shape
+    ahead = jnp.roll(grid, -1, axis=1).reshape(-1, 2)
+    seg = (ok & jnp.roll(ok, -1, axis=1)).reshape(-1)
+    start = grid.reshape(-1, 2)
+    ex, ey = ahead[:, 0] - start[:, 0], ahead[:, 1] - start[:, 1]
+    ee = jnp.where(seg, ex * ex + ey * ey, 0.0)
+    px = points[:, :1] - start[None, :, 0]
+    py = points[:, 1:] - start[None, :, 1]
+    t = jnp.clip(safe_div(px * ex[None] + py * ey[None], ee[None]), 0.0, 1.0)
+    d2 = ((px - t * ex[None]) ** 2 + (py - t * ey[None]) ** 2
+          + jnp.where(ok.reshape(-1), 0.0, jnp.inf)[None]
+          + jnp.where(problem.weight > 0, 0.0, jnp.inf)[:, None])
+    if lit is not None:
+        w0, w1 = lit.reshape(-1), jnp.roll(lit, -1, axis=1).reshape(-1)
+        w = w0[None] + t * (w1 - w0)[None]
+        d2 = d2 + (UNLIT_COST * problem.robust_scale * (1 - w)) ** 2
+    nearest = jnp.argmin(d2, axis=1)
+    rows = jnp.arange(points.shape[0])
+    return nearest, t[rows, nearest]
+
+
+def _second_step(params, problem, wall, k, theta, step):
+    """A Gauss-Newton step of the feet ``theta`` (P,) along their bounces ``k``, the
+    tangent by a central difference at the foot itself. Values only: the feet carry no
+    gradient."""
+    params, theta = jax.lax.stop_gradient((params, theta))
+    h = step / 8
+    rows = jnp.arange(theta.shape[0])
+    source = params.source(wall)
+
+    def at(t):
+        pts = caustics(wall, source, t, problem.bounces).points[k, rows]
+        return params.to_data_frame(pts, problem.frame_free)
+
+    x, tangent = at(theta), (at(theta + h) - at(theta - h)) / (2 * h)
+    dtheta = safe_div(dot(problem.points - x, tangent), dot(tangent, tangent))
+    return theta + jnp.clip(dtheta, -step, step)
 
 
 def prior_rows(params, problem):
@@ -177,20 +272,77 @@ def prior_rows(params, problem):
     return problem.noise * frame / problem.frame_sigma[jnp.array([0, 0, 1, 2])]
 
 
+# A ridge point on an unlit part of the caustic costs (this x the Cauchy scale)^2: about
+# what an outlier far from every curve costs, c^2 log(1 + 10^2).
+UNLIT_COST = 2.0
+
+
 def residuals(params, problem, wall=None, euclid=0.0):
-    """Robust residuals: P point distances, N M coverage gaps, 4 frame priors (``euclid``
-    as in ``distances``)."""
-    distance, coverage = distances(params, problem, wall, euclid)
+    """Robust residuals: P point distances, N M coverage gaps, P unlit weights of the
+    points (``UNLIT_COST``; 0 unless ``shadowed``), 4 frame priors (``euclid`` as in
+    ``distances``)."""
+    distance, coverage, unlit = distances(params, problem, wall, euclid)
     c = problem.robust_scale
     return jnp.concatenate([cauchy(distance, c),
                             jnp.sqrt(problem.coverage_weight) * cauchy(coverage, c),
-                            prior_rows(params, problem)])
+                            UNLIT_COST * c * unlit, prior_rows(params, problem)])
 
 
 def data_rows(params, problem, wall=None, euclid=0.0):
-    """The rows that are data (points and priors; not the coverage penalty)."""
-    distance, _ = distances(params, problem, wall, euclid)
-    return jnp.concatenate([cauchy(distance, problem.robust_scale), prior_rows(params, problem)])
+    """The rows that are data (points, their unlit weights and the priors; not the
+    coverage penalty)."""
+    distance, _, unlit = distances(params, problem, wall, euclid)
+    c = problem.robust_scale
+    return jnp.concatenate([cauchy(distance, c), UNLIT_COST * c * unlit,
+                            prior_rows(params, problem)])
+
+
+def shadow_costs(params, problem, log_shadows):
+    """(S,) a chamfer cost of ``params`` for each of the light's shadows ``log_shadows``
+    (S,), the rest of ``params`` as given (its own log_shadow unused): the ridge points'
+    Euclidean distances to the nearest lit model sample and the coverage gaps of the lit
+    samples, through the Cauchy transform, the coverage weighted as in ``residuals``.
+
+    The caustics, their window and the table of point-sample distances are computed once
+    for all S shadows, which change only which samples are lit: this is what lets the
+    source fit's search scan the shadow finely (a window's edge moves by p R along a
+    ray's path per unit of p, a lit order only about 2 R long).
+    """
+    wall, points, c = problem.wall, problem.points, problem.robust_scale
+    source = params.source(wall)
+    model = caustics(wall, source, problem.theta1, problem.bounces)
+    win = window(wall, source, model)
+    samples = params.to_data_frame(model.points, problem.frame_free).reshape(-1, 2)
+    drawn = model.drawn.reshape(-1)
+    gap2 = ((points[:, :1] - samples[None, :, 0]) ** 2 + (points[:, 1:] - samples[None, :, 1]) ** 2
+            + jnp.where(problem.weight > 0, 0.0, jnp.inf)[:, None])
+    # each sample's nearest point does not depend on the shadow, only whether it counts
+    gap = safe_sqrt(jnp.min(gap2, axis=0))
+    coverage = cauchy(jnp.maximum(gap - 3 * problem.noise, 0.0), c) ** 2
+
+    def one(log_shadow):
+        lit = drawn & (lit_weight(win, jnp.exp(log_shadow), problem.noise).reshape(-1) > 0.5)
+        near = jnp.min(jnp.where(lit[None], gap2, jnp.inf), axis=1)
+        d = jnp.where(jnp.any(lit), safe_sqrt(jnp.where(jnp.isfinite(near), near, 0.0)),
+                      10 * c)
+        return (jnp.sum(problem.weight * cauchy(d, c) ** 2)
+                + problem.coverage_weight * jnp.sum(jnp.where(lit, coverage, 0.0)))
+
+    return jax.lax.map(one, log_shadows)
+
+
+@eqx.filter_jit
+def nearest_orders(params, problem):
+    """(P,) the bounce order (1..N) of the drawn model caustic nearest each ridge point
+    (0 where nothing is drawn)."""
+    model, lit = _curve(params, problem, problem.wall, problem.theta1)
+    samples = model.points.reshape(-1, 2)
+    drawn = model.drawn & (lit > 0.5) if problem.shadowed else model.drawn
+    model = eqx.tree_at(lambda c: c.drawn, model, drawn)
+    gap2 = (jnp.sum((problem.points[:, None] - samples[None]) ** 2, axis=-1)
+            + jnp.where(model.drawn.reshape(-1), 0.0, jnp.inf)[None])
+    order = jnp.argmin(gap2, axis=1) // model.drawn.shape[1] + 1
+    return jnp.where(jnp.any(model.drawn), order, 0)
 
 
 @eqx.filter_jit
@@ -201,7 +353,8 @@ def noise_scale(params, problem):
 
 
 def make_problem(points, wall, bounces, samples=720, robust_scale=None, coverage_weight=0.05,
-                 frame_sigma=(0.005, 0.005, 0.005), frame_free=None, noise=None):
+                 frame_sigma=(0.005, 0.005, 0.005), frame_free=None, noise=None,
+                 shadowed=False):
     """A ``FitProblem`` for ridge points (P, 2) in the cavity frame.
 
     ``robust_scale`` defaults to 1% of the mean radius; ``frame_sigma`` is (shift / mean
@@ -228,5 +381,5 @@ def make_problem(points, wall, bounces, samples=720, robust_scale=None, coverage
                       jnp.asarray(theta_grid(samples)), jnp.asarray(scale),
                       jnp.asarray(float(coverage_weight)), jnp.asarray(sigma),
                       jnp.asarray(scale if noise is None else float(noise)), jnp.asarray(free),
-                      int(bounces))
+                      int(bounces), bool(shadowed))
 

@@ -13,7 +13,7 @@ robust residual variance, inflated by the residuals' correlation along the ridge
 """
 
 __all__ = ["SourceFit", "SourceFitOptions", "correlation_factor", "fit_source", "normalized",
-           "start_grid"]
+           "shadow_grid", "start_grid"]
 
 import dataclasses
 
@@ -33,6 +33,7 @@ from caustic_fit.fit.residuals import (
     make_problem,
     noise_scale,
     residuals,
+    shadow_costs,
 )
 from caustic_fit.fit.solver import covariance_sigma, lm_solve, take, verdict
 from caustic_fit.optics.wall import AbstractWall
@@ -77,14 +78,16 @@ def _source_solve(y0, origin, problem, rtol, atol, max_steps):
 
 
 def start_grid(azimuths: int = 24,
-               inverse_distances: tuple[float, ...] = (0.0, 0.4, 0.8, 1.25, 1.7, 2.4, 3.5, 6.0)
-               ) -> SourceParams:
-    """A batched SourceParams over the (from_angle, inverse_distance) grid."""
+               inverse_distances: tuple[float, ...] = (0.0, 0.4, 0.8, 1.25, 1.7, 2.4, 3.5, 6.0),
+               shadows: tuple[float, ...] = (1.0,)) -> SourceParams:
+    """A batched SourceParams over the (from_angle, inverse_distance, shadow) grid."""
     a = np.linspace(-np.pi, np.pi, azimuths, endpoint=False)
-    aa, qq = np.meshgrid(a, np.asarray(inverse_distances, float), indexing="ij")
+    aa, qq, ss = np.meshgrid(a, np.asarray(inverse_distances, float),
+                             np.log(np.asarray(shadows, float)), indexing="ij")
     n = aa.size
     # numpy leaves: taking one start is then no jax operation of its own (nor a compile)
-    return SourceParams(aa.ravel(), qq.ravel(), np.zeros((n, 2)), np.zeros(n), np.zeros(n))
+    return SourceParams(aa.ravel(), qq.ravel(), np.zeros((n, 2)), np.zeros(n), np.zeros(n),
+                        ss.ravel())
 
 
 def _distinct(starts, order, keep, angle=np.radians(20), q=0.3):
@@ -108,12 +111,13 @@ def _local_grids(starts, picks):
     to the neighbouring grid values."""
     a = np.asarray(starts.from_angle, float)
     q = np.asarray(starts.inverse_distance, float)
+    shadow = np.asarray(starts.log_shadow, float)
     qs = np.unique(q)
     da = 2 * np.pi / max(len(np.unique(a.round(12))), 1)
     n, per = len(a), len(a) // len(picks)
     na = max(2, int(round(np.sqrt(2 * per))))
     nq = max(1, per // na)
-    out_a, out_q = [], []
+    out_a, out_q, out_s = [], [], []
     for i in picks:
         j = int(np.searchsorted(qs, q[i]))
         lo = (qs[j - 1] + q[i]) / 2 if j > 0 else q[i] - (qs[min(j + 1, len(qs) - 1)] - q[i]) / 2
@@ -123,11 +127,13 @@ def _local_grids(starts, picks):
                              indexing="ij")
         out_a.append(aa.ravel())
         out_q.append(qq.ravel())
-    fa, fq = np.concatenate(out_a), np.concatenate(out_q)
+        out_s.append(np.full(aa.size, shadow[i]))
+    fa, fq, fs = (np.concatenate(v) for v in (out_a, out_q, out_s))
     fill = n - len(fa)  # the rest of the batch: the picks themselves again
     fa = np.concatenate([fa, np.resize(a[picks], fill)])
     fq = np.concatenate([fq, np.resize(q[picks], fill)])
-    return SourceParams(fa, fq, np.zeros((n, 2)), np.zeros(n), np.zeros(n))
+    fs = np.concatenate([fs, np.resize(shadow[picks], fill)])
+    return SourceParams(fa, fq, np.zeros((n, 2)), np.zeros(n), np.zeros(n), fs)
 
 
 def normalized(params: SourceParams) -> SourceParams:
@@ -158,6 +164,10 @@ class SourceFitOptions:
             ``score_coverage``; LM runs from the ``keep`` best that differ from each other.
         rtol, atol, max_steps: LM settings (the nearest-point assignment changes in
             jumps, so the last digits come slowly).
+        shadows: the light's 3D shadows p (``caustic_fit.optics.lit``) scanned, in
+            increasing order (``shadow_grid``): each start is scored at its best of them,
+            and the fit's p is profiled over them (``fit_source``); () draws every bounce
+            in full (no 3D window).
     """
 
     samples: int = 720
@@ -173,6 +183,7 @@ class SourceFitOptions:
     rtol: float = 1e-6
     atol: float = 1e-8
     max_steps: int = 200
+    shadows: tuple[float, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -185,13 +196,20 @@ class SourceFit:
         converged, message: the verdict; the message is "" when converged.
         cost, start_cost: at the end and at the grid start (both with the final priors).
         alternatives: (SourceParams, cost ratio) of the other solved starts whose cost is
-            within 1% of the best start's (the ratio of the two, both from the loose
-            solves) and whose inverse_distance differs by more than 0.02.
+            within 5% of the best start's (the ratio of the two, both from the loose
+            solves) and whose light differs: inverse_distance by more than 0.02 or
+            from_angle by more than 1 degree.
         steps: LM steps over both passes.
         noise: the robust residual scale of the points, length units.
         covariance: in the order of ``ravel_pytree(params)``.
         distances: (P,) signed distances of the points to the fitted caustics, length.
         problem: the ``FitProblem`` of the last pass.
+        profile: (shadows (S,), costs (S,)): the fit's cost over the light's shadow p with
+            the rest held at the fit (empty arrays without ``options.shadows``).
+        first_cost: the best start's cost after its loose solve, to which the
+            alternatives' cost ratios refer.
+        shadow_bounded: whether the fit's cost bounds the shadow on both sides (then
+            sigma.log_shadow is its sigma; else the photo does not tell it).
     """
 
     params: SourceParams
@@ -206,6 +224,9 @@ class SourceFit:
     covariance: np.ndarray
     distances: np.ndarray
     problem: FitProblem
+    profile: tuple = (np.zeros(0), np.zeros(0))
+    first_cost: float = float("nan")
+    shadow_bounded: bool = False
 
 
 def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int = 1,
@@ -215,7 +236,8 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     Arguments:
         points: (P, 2) ridge points in the cavity frame, length units.
         wall: the wall (held fixed).
-        bounces: bounces in the model.
+        bounces: bounces in the model (with ``options.shadows``: the largest order
+            considered; which of them reach the plane is the shadow's to say).
         options: ``SourceFitOptions``.
 
     Returns:
@@ -225,28 +247,10 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     require_x64("fit_source")
     o = options
     points = np.asarray(points, float).reshape(-1, 2)
+    shadowed = bool(o.shadows)
     problem = make_problem(points, wall, bounces, o.samples, o.robust_scale,
-                           o.coverage_weight, o.frame_sigma)
-    starts = start_grid(o.azimuths, o.inverse_distances)
-    # The starts are scored with a wider robust scale and the coverage counted in full (a
-    # symmetric chamfer cost): with the fit's own narrow scale every point of a wrong
-    # start saturates the loss and the ranking says little about the basin. A few hundred
-    # points rank the basins as well as all of them, at a fraction of the cost.
-    radius = float(wall.mean_radius())
-    few = points[np.linspace(0, len(points) - 1, min(len(points), o.score_points)).round()
-                 .astype(int)] if len(points) else points
-    scoring = make_problem(few, wall, bounces, o.samples, o.score_scale * radius,
-                           o.score_coverage, o.frame_sigma, noise=0.003 * radius)
-    score = np.asarray(_start_costs(starts, scoring))
-    order = np.argsort(np.where(np.isfinite(score), score, np.inf))
-    # A second round on local grids about twice as many candidates (the same batch size,
-    # so the same compiled scorer): it ranks the basins better than the grid's spacing
-    # lets the first round do, and the LM starts nearer their minima.
-    local = _local_grids(starts, _distinct(starts, order, 2 * o.keep))
-    score = np.asarray(_start_costs(local, scoring))
-    starts = local
-    order = np.argsort(np.where(np.isfinite(score), score, np.inf))
-    chosen = _distinct(starts, order, o.keep)
+                           o.coverage_weight, o.frame_sigma, shadowed=shadowed)
+    starts, chosen = _search(points, wall, bounces, o)
     # The starts are solved loosely (their basins are told apart long before the last
     # digits), then the best is polished; the tolerances are traced, so one compiled
     # solver serves both.
@@ -258,10 +262,18 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     best = int(np.argmin(cost))
     first = solved[best]
     # Second pass: the priors weighted by the residual scale the data show.
+    radius = float(wall.mean_radius())
     noise = max(float(first["noise"]), 1e-9 * radius)
     problem = eqx.tree_at(lambda p: p.noise, problem, jnp.asarray(noise))
-    out = _source_solve(first["value"], take(starts, chosen[best]), problem,
-                        jnp.asarray(o.rtol), jnp.asarray(o.atol), o.max_steps)
+    tight = (jnp.asarray(o.rtol), jnp.asarray(o.atol), o.max_steps)
+    origin = take(starts, chosen[best])
+    out = _source_solve(first["value"], origin, problem, *tight)
+    steps = int(first["steps"]) + int(out["steps"])
+    profile = (np.zeros(0), np.zeros(0))
+    bounded = False
+    if shadowed:
+        out, profile, more, bounded = _profiled(out, origin, problem, o, tight)
+        steps += more
     params, sigma, final = out["value"], out["sigma"], float(out["cost"])
     failed = first["result"] if first["result"] != optx.RESULTS.successful else out["result"]
     converged, message = verdict(failed, final, float(out["origin_cost"]), (params, sigma))
@@ -272,14 +284,158 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
                                      f"+- {sq:.4f} < 0): no lamp or sun fits the ridges")
     close = [(normalized(solved[i]["value"]), float(cost[i] / cost[best]))
              for i in range(len(solved))
-             if i != best and cost[i] <= 1.01 * cost[best]
-             and abs(float(solved[i]["value"].inverse_distance - params.inverse_distance)) > 0.02]
+             if i != best and cost[i] <= 1.05 * cost[best] and _differs(solved[i]["value"], params)]
     return SourceFit(
         params=normalized(params), sigma=sigma, converged=converged, message=message,
         cost=final, start_cost=float(out["origin_cost"]), alternatives=close,
-        steps=int(first["steps"]) + int(out["steps"]), noise=noise,
-        covariance=np.asarray(out["covariance"]),
-        distances=np.asarray(out["distances"])[: len(points)], problem=problem)
+        steps=steps, noise=noise, covariance=np.asarray(out["covariance"]),
+        distances=np.asarray(out["distances"])[: len(points)], problem=problem,
+        profile=profile, first_cost=float(cost[best]),
+        shadow_bounded=bounded)
+
+
+def _differs(a, b):
+    """Whether two fitted lights are different answers (not one basin reached twice)."""
+    turn = abs(float(np.angle(np.exp(1j * float(a.from_angle - b.from_angle)))))
+    return (abs(float(a.inverse_distance - b.inverse_distance)) > 0.02
+            or turn > np.radians(1.0))
+
+
+def _search(points, wall, bounces, o):
+    """The start grid scored on a few of the points, then local grids about the best:
+    (starts, indices of the ``o.keep`` best distinct ones)."""
+    starts = start_grid(o.azimuths, o.inverse_distances)
+    # The starts are scored with a wider robust scale and the coverage counted in full (a
+    # symmetric chamfer cost): with the fit's own narrow scale every point of a wrong
+    # start saturates the loss and the ranking says little about the basin. A few hundred
+    # points rank the basins as well as all of them, at a fraction of the cost.
+    radius = float(wall.mean_radius())
+    few = points[np.linspace(0, len(points) - 1, min(len(points), o.score_points)).round()
+                 .astype(int)] if len(points) else points
+    scoring = make_problem(few, wall, bounces, o.samples, o.score_scale * radius,
+                           o.score_coverage, o.frame_sigma, noise=0.003 * radius,
+                           shadowed=bool(o.shadows))
+    starts, score = _scored(starts, scoring, o.shadows)
+    order = np.argsort(np.where(np.isfinite(score), score, np.inf))
+    # A second round on local grids about twice as many candidates (the same batch size,
+    # so the same compiled scorer): it ranks the basins better than the grid's spacing
+    # lets the first round do, and the LM starts nearer their minima.
+    local = _local_grids(starts, _distinct(starts, order, 2 * o.keep))
+    local, score = _scored(local, scoring, o.shadows)
+    order = np.argsort(np.where(np.isfinite(score), score, np.inf))
+    return local, _distinct(local, order, o.keep)
+
+
+@persistent
+def _shadow_scores(starts, problem, log_shadows):
+    return jax.vmap(lambda y: shadow_costs(y, problem, log_shadows))(starts)
+
+
+def _scored(starts, scoring, shadows):
+    """(starts, costs (n,)): the starts scored; with ``shadows``, each start's shadow set
+    to the best of them for it (``shadow_costs``) and its cost that one's."""
+    if not shadows:
+        return starts, np.asarray(_start_costs(starts, scoring))
+    logs = np.log(np.asarray(shadows, float))
+    table = np.asarray(_shadow_scores(starts, scoring, jnp.asarray(logs)))
+    table = np.where(np.isfinite(table), table, np.inf)
+    pick = np.argmin(table, axis=1)
+    starts = eqx.tree_at(lambda p: p.log_shadow, starts, logs[pick])
+    return starts, table[np.arange(len(pick)), pick]
+
+
+def shadow_grid(low: float, high: float) -> tuple[float, ...]:
+    """The light's shadows p that the source fit scans: ratios of 1.3 from ``low`` up to
+    1, then steps of 0.45 up to ``high``. A window's edge moves along a ray's path by
+    R per unit of p (the sun), and a lit order is about 2 R of path: the steps keep it
+    from jumping over one; below 1 the edges move less and a ratio serves."""
+    if not 0 < low < high:
+        raise ValueError(f"the shadow range must be 0 < low < high, got {low}, {high}")
+    below = np.exp(np.arange(np.log(low), np.log(min(high, 1.0)), np.log(1.3)))
+    above = np.arange(1.0, high, 0.45) if high > 1 else np.zeros(0)
+    return tuple(float(v) for v in np.concatenate([below, above, [high]]))
+
+
+def _shadow_costs(params, problem, grid):
+    """(S,) the fit's cost at ``params`` with its shadow set to each of ``grid`` (S,)."""
+    n = len(grid)
+    batch = jax.tree_util.tree_map(
+        lambda v: np.broadcast_to(np.asarray(v), (n, *np.shape(v))), params)
+    batch = eqx.tree_at(lambda p: p.log_shadow, batch, np.log(grid))
+    return np.asarray(_start_costs(batch, problem))
+
+
+def _with_shadow(params, log_shadow):
+    return eqx.tree_at(lambda p: p.log_shadow, params, jnp.asarray(float(log_shadow)))
+
+
+def _profiled(out, origin, problem, o, tight):
+    """The shadow placed, then solved with the rest: the chamfer cost (``shadow_costs``)
+    over ``o.shadows`` with the rest held, again on a fine grid between the best one's
+    neighbours, and LM from there with the shadow free (the window's soft edges give it
+    a gradient only within a few noise widths of where the ridges end, so LM must start
+    that close).
+
+    Returns (out, (grid, costs), LM steps added, bounded): the profile is the fit's cost
+    over ``o.shadows`` with the rest held at the end; ``bounded``: whether the ridges
+    tell the shadow (``_shadow_told``).
+    """
+    grid = np.asarray(o.shadows, float)
+    chamfer = lambda g: np.asarray(_shadow_scores(  # noqa: E731
+        jax.tree_util.tree_map(lambda v: np.asarray(v)[None], out["value"]), problem,
+        jnp.asarray(np.log(g))))[0]
+    costs = chamfer(grid)
+    i = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
+    fine = np.geomspace(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)], len(grid))
+    near = chamfer(fine)
+    best = float(np.log(fine[int(np.argmin(np.where(np.isfinite(near), near, np.inf)))]))
+    steps = 0
+    if abs(best - float(out["value"].log_shadow)) > 1e-12:
+        again = _source_solve(_with_shadow(out["value"], best), origin, problem, *tight)
+        steps = int(again["steps"])
+        if float(again["cost"]) < float(out["cost"]):
+            out = again
+    bounded, out = _shadow_told(out, problem)
+    return out, (grid, _shadow_costs(out["value"], problem, grid)), steps, bounded
+
+
+# The ridges tell the shadow when they bound log p to within this sigma.
+SHADOW_TOLD = 0.3
+# log p about the fit over which its profile is read, and the steps there.
+PROFILE_SPAN, PROFILE_STEPS = 0.6, 121
+
+
+def _shadow_told(out, problem):
+    """Whether the ridges bound the shadow, and out with its sigma: the run of log p
+    about the fit over which the fit's cost (coverage included: a lit stretch of caustic
+    without ridge points is what bounds the window from one side, a ridge point beyond
+    its end from the other) stays within noise^2 (one unit of chi^2 before the
+    correlation factor) of its least, the rest held. Half that run is the sigma of
+    log p (put in the covariance, alone: its coupling to the others is left out). A run
+    that reaches either end of the span, or a sigma above ``SHADOW_TOLD``, does not
+    bound it: then the sigma is 0 and the shadow is not reported.
+    """
+    centre = float(out["value"].log_shadow)
+    logs = centre + np.linspace(-PROFILE_SPAN, PROFILE_SPAN, PROFILE_STEPS)
+    costs = _shadow_costs(out["value"], problem, np.exp(logs))
+    costs = np.where(np.isfinite(costs), costs, np.inf)
+    best = int(np.argmin(costs))
+    ok = costs <= costs[best] + float(problem.noise) ** 2
+    lo = best
+    while lo > 0 and ok[lo - 1]:
+        lo -= 1
+    hi = best
+    while hi < len(ok) - 1 and ok[hi + 1]:
+        hi += 1
+    step = logs[1] - logs[0]
+    sigma = max(0.5 * (logs[hi] - logs[lo]), step / 2)
+    bounded = lo > 0 and hi < len(ok) - 1 and sigma < SHADOW_TOLD
+    cov = np.array(out["covariance"], float)
+    cov[-1, :] = cov[:, -1] = 0.0  # log_shadow, the last leaf of SourceParams
+    cov[-1, -1] = sigma**2 if bounded else 0.0
+    unravel = jax.flatten_util.ravel_pytree(out["value"])[1]
+    sigma_tree = unravel(jnp.asarray(np.sqrt(np.clip(np.diag(cov), 0, None))))
+    return bool(bounded), dict(out, covariance=cov, sigma=sigma_tree)
 
 
 def correlation_factor(residuals: Float[ArrayLike, " P"], max_lag: int = 30) -> float:

@@ -93,7 +93,7 @@ def window(wall, source, caustic) -> Window:
     return Window(path, start, chord, reach)
 
 
-def lit_weight(win: Window, shadow, width) -> Float[Array, "N M"]:
+def lit_weight(win: Window, shadow, width, margin=0.0) -> Float[Array, "N M"]:
     """A smooth 0..1 weight of the caustic points that the light draws on the plane.
 
     Arguments:
@@ -101,14 +101,15 @@ def lit_weight(win: Window, shadow, width) -> Float[Array, "N M"]:
         width: the soft edge, length units (> 0): a logistic step of this scale at
             each end of the window, so the weight is differentiable in p and in every
             parameter of the path.
+        margin: how far (length units of path) each end is moved outwards.
 
     Returns:
         (N, M) weights in [0, 1].
     """
     lo, hi = win.bounds(shadow)
     hi = jnp.where(jnp.isfinite(hi), hi, jnp.finfo(float).max)
-    rise = jax.nn.sigmoid((win.path - lo[None]) / width)
-    fall = jax.nn.sigmoid((hi[None] - win.path) / width)
+    rise = jax.nn.sigmoid((win.path - lo[None] + margin) / width)
+    fall = jax.nn.sigmoid((hi[None] + margin - win.path) / width)
     return rise * fall
 
 

@@ -48,6 +48,7 @@ class EstimateJob:
         overlay: where to draw each fit (a PNG path; with ``many``, the photo's name is
             put before its suffix), or None.
         many: whether the batch has more than one photo.
+        rim_height: the rim's height above the caustic plane (cavity units), or None.
     """
 
     cavity: str | dict
@@ -58,6 +59,7 @@ class EstimateJob:
     camera: Camera | None = None
     overlay: str | None = None
     many: bool = False
+    rim_height: float | None = None
 
 
 def expand_photos(items: Iterable[str], list_file: str | None = None) -> list[str]:
@@ -118,7 +120,7 @@ def job_digest(job: EstimateJob) -> str:
                                               list(job.camera.size))
     outline = None if job.outline is None else job.outline.to_dict()
     text = json.dumps([job.cavity, dataclasses.asdict(job.settings), job.bounces, outline,
-                       job.gamma, camera], sort_keys=True, default=str)
+                       job.gamma, camera, job.rim_height], sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -137,7 +139,7 @@ def _estimate(job, path):
     lum = read_photo(path, gamma=job.gamma, camera=job.camera)
     require_contrast(lum)
     pf = estimate_photo(lum, wall, job.settings, job.bounces, job.outline, path,
-                        camera=job.camera)
+                        camera=job.camera, rim_height=job.rim_height)
     doc = dict(pf.doc)
     if job.overlay:
         target = overlay_path(job.overlay, path, job.many)

@@ -17,7 +17,14 @@ from jaxtyping import Float
 
 from caustic_fit.errors import RunError
 from caustic_fit.fit.reflectivity import ReflectivityOptions, estimate_reflectivity
-from caustic_fit.fit.source import SourceFit, SourceFitOptions, correlation_factor, fit_source
+from caustic_fit.fit.residuals import nearest_orders
+from caustic_fit.fit.source import (
+    SourceFit,
+    SourceFitOptions,
+    correlation_factor,
+    fit_source,
+    shadow_grid,
+)
 from caustic_fit.optics.wall import AbstractWall
 from caustic_fit.photo.calibration import Camera
 from caustic_fit.photo.ellipse import ImageEllipse
@@ -26,8 +33,9 @@ from caustic_fit.pipeline.measure import Measurement, measure, px_per_unit
 from caustic_fit.pipeline.settings import Settings
 from caustic_fit.specs import wall_to_dict
 
-__all__ = ["PhotoFit", "data_frame_px", "estimate_photo", "finite_or_null", "fit_options",
-           "photo_doc", "reflectivity_doc", "source_doc", "source_position"]
+__all__ = ["AMBIGUOUS", "COMPARABLE_CHI2", "PhotoFit", "ambiguity_checked", "data_frame_px",
+           "estimate_photo", "finite_or_null", "fit_options", "light_3d_doc", "photo_doc",
+           "reflectivity_doc", "source_doc", "source_position"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,13 +84,14 @@ def fit_options(settings, wall):
         frame_sigma=(fr.shift_sigma, math.radians(fr.rotation_sigma_deg), fr.scale_sigma),
         azimuths=st.azimuths, inverse_distances=st.inverse_distances, keep=st.keep,
         score_scale=st.score_scale, score_coverage=st.score_coverage_weight,
-        rtol=so.rtol, atol=so.atol, max_steps=so.max_steps)
+        rtol=so.rtol, atol=so.atol, max_steps=so.max_steps,
+        shadows=shadow_grid(*s.shadow_range) if s.shadow_range else ())
 
 
 def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Settings,
                    bounces: int | None = None, outline: ImageEllipse | None = None,
                    photo: str = "photo", similarity: bool = False, reflectivity: bool = True,
-                   camera: Camera | None = None) -> PhotoFit:
+                   camera: Camera | None = None, rim_height: float | None = None) -> PhotoFit:
     """Run estimate-source on one luminance image.
 
     Arguments:
@@ -94,6 +103,9 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
         reflectivity: measure the reflectivity (where the settings enable it).
         camera: a ``Camera`` (the photo already undistorted with it) or None; with it an
             oblique view is mapped by the plane's homography (``measure``).
+        rim_height: the rim's height above the caustic plane, the cavity's length unit,
+            or None: with it the light's shadow is reported as the sun's elevation or the
+            lamp's height (``light_3d_doc``).
 
     Returns:
         A ``PhotoFit``; its ``doc`` is the JSON document. A fit that does not converge
@@ -121,10 +133,12 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
     res = dataclasses.replace(
         res, sigma=jax.tree_util.tree_map(lambda v: v * math.sqrt(tau), res.sigma),
         covariance=res.covariance * tau)
+    res = ambiguity_checked(res, tau)
     refl = None
     if reflectivity and settings.reflectivity.enabled:
         refl = reflectivity_doc(lum, m, wall, res, bounces)
     doc = photo_doc(photo, m, wall, res, bounces, d, inlier, tau, refl)
+    doc["light_3d"] = finite_or_null(light_3d_doc(res, wall, rim_height, inlier))
     return PhotoFit(str(photo), lum, m, wall, bounces, res, d, refl, doc)
 
 
@@ -147,10 +161,95 @@ def photo_doc(photo, m, wall, res, bounces, d, inlier, tau, refl):
                 "frame": _frame_doc(res.params, res.problem),
                 "alternatives": [{"from_deg": math.degrees(float(a.from_angle)),
                                   "inverse_distance": float(a.inverse_distance),
-                                  "cost_ratio": c}
+                                  "cost_ratio": c,
+                                  "delta_chi2": _delta_chi2(c, res, tau)}
                                  for a, c in res.alternatives],
+                "ambiguous": res.message.startswith(AMBIGUOUS),
                 "message": res.message or "converged"},
     })
+
+
+# An alternative within this many units of chi^2 of the best fit is as good an answer.
+COMPARABLE_CHI2 = 9.0
+AMBIGUOUS = "ambiguous"
+
+
+def _delta_chi2(ratio, res, tau):
+    """The cost above the best fit's of an alternative (its loose solve's cost ratio to
+    the best's), in units of chi^2: cost over noise^2 times the correlation factor."""
+    return (ratio - 1.0) * res.first_cost / (res.noise**2 * tau)
+
+
+def ambiguity_checked(res: SourceFit, tau: float) -> SourceFit:
+    """``res`` refused as ambiguous where another solved start fits comparably.
+
+    An alternative is comparable when its cost is within ``COMPARABLE_CHI2`` of the
+    best's (``_delta_chi2``) and its light is elsewhere: more than 3 of the best fit's
+    sigmas away in from_angle or inverse_distance. Then no answer is given: converged is
+    False and the message, which starts with "ambiguous", names both lights.
+    """
+    if not res.converged:
+        return res
+    p, s = res.params, res.sigma
+    for alt, ratio in res.alternatives:
+        far = (abs(float(np.angle(np.exp(1j * float(alt.from_angle - p.from_angle)))))
+               > 3 * float(s.from_angle)
+               or abs(float(alt.inverse_distance - p.inverse_distance))
+               > 3 * float(s.inverse_distance))
+        if far and _delta_chi2(ratio, res, tau) < COMPARABLE_CHI2:
+            message = (f"{AMBIGUOUS}: two lights fit the ridges comparably (from_deg "
+                       f"{math.degrees(float(p.from_angle)):.1f}, inverse_distance "
+                       f"{float(p.inverse_distance):.3f}; from_deg "
+                       f"{math.degrees(float(alt.from_angle)):.1f}, inverse_distance "
+                       f"{float(alt.inverse_distance):.3f}): more bounce orders or a wider "
+                       "view of the caustic would tell them apart")
+            return dataclasses.replace(res, converged=False, message=message)
+    return res
+
+
+def light_3d_doc(res: SourceFit, wall, rim_height, inlier) -> dict | None:
+    """The light in 3D: its shadow p (``caustic_fit.optics.lit``) with the sigma of log p
+    (``fit.source``: from the fit's cost profiled over it), the orders the ridge points
+    lie on, and the sun's elevation or the lamp's height where the rim's
+    height is given. None without a shadowed fit; null values with a reason where the
+    photo does not bound the shadow."""
+    grid = res.profile[0]
+    if not len(grid):
+        return None
+    orders = np.asarray(nearest_orders(res.params, res.problem))[: len(inlier)][inlier]
+    seen = [int(k) for k in range(1, res.problem.bounces + 1)
+            if np.sum(orders == k) >= max(10, 0.05 * len(orders))]
+    doc = {"shadow": None, "log_shadow_sigma": None, "orders_seen": seen,
+           "elevation_deg": None, "elevation_sigma_deg": None, "height": None,
+           "height_sigma": None, "reason": None}
+    if not res.shadow_bounded:
+        doc["reason"] = ("the photo does not bound the light's shadow: the orders it shows "
+                         "fit as well with the window opened further")
+        return doc
+    logs = np.log(grid)
+    p, sigma = float(np.exp(float(res.params.log_shadow))), float(res.sigma.log_shadow)
+    if not logs[0] < math.log(p) < logs[-1]:
+        doc["reason"] = "the light's shadow lies at the end of the range scanned"
+        return doc
+    doc.update(shadow=p, log_shadow_sigma=sigma)
+    if rim_height is None:
+        doc["reason"] = "the rim's height is not given: the shadow alone is reported"
+        return doc
+    q, radius = float(res.params.inverse_distance), float(wall.mean_radius())
+    sq = float(res.sigma.inverse_distance)
+    if q <= 2 * sq:  # parallel within its sigma: the sun, e = atan(W / (p R))
+        t = rim_height / (radius * p)
+        e = math.atan(t)
+        doc.update(elevation_deg=math.degrees(e),
+                   elevation_sigma_deg=math.degrees(t / (1 + t * t) * sigma))
+        return doc
+    # H = W (1 + 1 / (p q)): dH = -W / (p q) (dlog p + dq / q)
+    c = res.covariance
+    g = np.array([1.0, 1.0 / q])
+    var = g @ np.array([[c[-1, -1], c[-1, 1]], [c[1, -1], c[1, 1]]]) @ g
+    doc.update(height=rim_height * (1 + 1 / (p * q)),
+               height_sigma=rim_height / (p * q) * math.sqrt(max(var, 0.0)))
+    return doc
 
 
 def source_position(params, wall, cov):

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from caustic_fit.errors import InputError, RunError
+from caustic_fit.optics.lit import shadow_of
 from caustic_fit.photo.image import read_photo
 from caustic_fit.pipeline.estimate import estimate_photo
 from caustic_fit.pipeline.measure import px_per_unit
@@ -32,8 +33,12 @@ def truth_of(scene):
     wall, src = scene.wall, scene.source
     q = 0.0 if scene.is_parallel else float(src.inverse_distance(wall))
     xy = None if scene.is_parallel else [float(v) for v in np.asarray(src.position)]
+    radius = float(wall.mean_radius())
     return {"from_deg": math.degrees(float(src.from_angle(wall))), "inverse_distance": q,
-            "xy": xy, "reflectivity": scene.reflectivity}
+            "xy": xy, "reflectivity": scene.reflectivity,
+            "shadow": shadow_of(q, radius, scene.wall_height, scene.height, scene.elevation),
+            "elevation_deg": None if scene.elevation is None else math.degrees(scene.elevation),
+            "height": scene.height, "rim_height": scene.wall_height}
 
 
 def one(path, settings, seed=None, rays=None, photo=None, keep=False):
@@ -75,7 +80,7 @@ def trip(scene, label, settings, seed=None, rays=None, photo=None, keep=False, *
            "render_s": rendered - started}
     try:
         pf = estimate_photo(lum, scene.wall, settings, scene.bounces, photo=name or label,
-                            camera=camera)
+                            camera=camera, rim_height=scene.wall_height)
     except (RunError, InputError) as err:
         row.update(converged=False, error=str(err))
         return (row, None) if keep else row
@@ -84,7 +89,8 @@ def trip(scene, label, settings, seed=None, rays=None, photo=None, keep=False, *
     row.update(converged=doc["fit"]["converged"], message=doc["fit"]["message"],
                source=doc["source"], reflectivity=doc["reflectivity"],
                rms_px=doc["fit"]["rms_px"], px_per_mm=px_per_unit(pf.plane_map),
-               alternatives=doc["fit"]["alternatives"])
+               alternatives=doc["fit"]["alternatives"], ambiguous=doc["fit"]["ambiguous"],
+               light_3d=doc["light_3d"])
     t, s = row["truth"], doc["source"]
     if t["xy"] is not None and s["x"] is not None:
         miss = math.hypot(s["x"] - t["xy"][0], s["y"] - t["xy"][1])

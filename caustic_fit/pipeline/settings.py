@@ -48,6 +48,7 @@ RANGES = {
     "extraction.min_inlier_fraction": Range(0, high=1),
     "model.bounces": Range(1, limit=MAX_BOUNCES),
     "model.samples": Range(8, limit=MAX_SAMPLES),
+    "model.shadow_range": Range(0, high=2),
     "starts.azimuths": Range(1, limit=360),
     "starts.inverse_distances": Range(1, limit=64),
     "starts.score_scale": Range(0, above=True),
@@ -76,10 +77,13 @@ class Extraction:
 
 @dataclasses.dataclass(frozen=True)
 class Model:
-    """The model fitted: bounces (when not given) and first-hit samples of its curves."""
+    """The model fitted: bounces (when not given), first-hit samples of its curves, and
+    the range (low, high) of the light's 3D shadow scanned (empty: every bounce drawn
+    in full)."""
 
     bounces: int
     samples: int
+    shadow_range: tuple[float, ...]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,6 +187,10 @@ def _typed(kind, value, where):
 def _checked(kind, value, key, where):
     """``_value`` of setting ``key`` (table.key), in its ``RANGES`` entry."""
     value = _value(kind, value, f"{where}: {key}")
+    if key == "model.shadow_range" and value and not (len(value) == 2
+                                                      and 0 < value[0] < value[1]):
+        raise InputError(f"{where}: {key} must be [] or [low, high] with 0 < low < high, "
+                         f"got {list(value)}")
     if kind is not bool:
         complaint = RANGES[key].complaint(len(value) if isinstance(value, tuple) else value)
         if complaint:

@@ -1,0 +1,94 @@
+"""The source fit with the light in 3D: ridge points only where the light reaches the plane.
+
+The points are the model caustic's, kept where ``caustic_fit.truth.lit_flags`` (the
+render kernel's chords and the scene's heights: not ``optics.lit``) says a 3D ray lands
+there, and jittered with Gaussian noise of 0.03 mm (0.25 px at 8 px/mm). The fit must
+find the azimuth, the inverse distance and the light's shadow again within 4 of its own
+sigmas (a false failure rate of ~1e-4 each if the sigmas are honest).
+"""
+
+import dataclasses
+import math
+
+import equinox as eqx
+import numpy as np
+import pytest
+
+import caustic_fit as cf
+from caustic_fit import fit
+from caustic_fit.optics.caustic import theta_grid
+from caustic_fit.optics.lit import shadow_of
+from caustic_fit.pipeline.estimate import COMPARABLE_CHI2, ambiguity_checked
+from caustic_fit.render import parse_scene
+from caustic_fit.truth import lit_flags
+
+R = 40.0
+BASE = {"cavity": {"kind": "circle", "radius": R}, "optics": {"reflectivity": 0.9},
+        "camera": {"kind": "orthographic", "width": 800, "height": 800, "px_per_mm": 8.0}}
+# (source table, rim height W, bounces): a low sun over a deep cup (the first two orders
+# in the rim's shadow), a sun over a shallow one, a lamp inside above the rim, a lamp
+# outside.
+SCENES = [
+    ({"kind": "parallel", "from_deg": 17.2, "elevation_deg": 17.0}, 60.0, 3),
+    ({"kind": "parallel", "from_deg": -120.0, "elevation_deg": 40.0}, 25.0, 2),
+    ({"kind": "point", "x": 8.0, "y": -5.0, "height": 70.0}, 40.0, 2),
+    ({"kind": "point", "x": -90.0, "y": 40.0, "height": 80.0}, 30.0, 2),
+]
+
+
+def _points(tables, bounces, n=700, seed=3):
+    scene = parse_scene(tables)
+    curve = cf.caustics(scene.wall, scene.source, theta_grid(4000), bounces)
+    lit = lit_flags(scene, curve)
+    clean = np.asarray(curve.points)[lit]
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(clean), min(n, len(clean)), replace=False)
+    return scene, clean[pick] + rng.normal(0, 0.03, (len(pick), 2))
+
+
+@pytest.fixture(scope="module", params=range(len(SCENES)))
+def shadowed_fit(request):
+    source, height, bounces = SCENES[request.param]
+    tables = {**BASE, "source": source, "scene": {"wall_height": height},
+              "optics": {"reflectivity": 0.9, "bounces": bounces}}
+    scene, points = _points(tables, bounces)
+    options = fit.SourceFitOptions(samples=720, shadows=fit.shadow_grid(0.03, 13.0))
+    return scene, fit.fit_source(points, scene.wall, bounces, options)
+
+
+def test_shadowed_fit_recovers_the_light_in_3d(shadowed_fit):
+    scene, res = shadowed_fit
+    p, s = res.params, res.sigma
+    q = 0.0 if scene.is_parallel else float(scene.source.inverse_distance(scene.wall))
+    frm = float(scene.source.from_angle(scene.wall))
+    shadow = shadow_of(q, R, scene.wall_height, scene.height, scene.elevation)
+    assert res.converged, res.message
+    turn = math.remainder(float(p.from_angle) - frm, 2 * math.pi)
+    assert abs(turn) < 4 * float(s.from_angle)
+    assert abs(float(p.inverse_distance) - q) < 4 * float(s.inverse_distance)
+    if math.isfinite(shadow) and res.shadow_bounded:
+        assert abs(float(p.log_shadow) - math.log(shadow)) < 4 * float(s.log_shadow)
+
+
+def test_a_low_sun_over_a_deep_cup_bounds_its_shadow(shadowed_fit):
+    """Only the third order is lit, and only in part: the window's two edges are seen, so
+    the elevation is measured."""
+    scene, res = shadowed_fit
+    if not (scene.is_parallel and scene.wall_height > R):
+        pytest.skip("the deep-cup scene only")
+    assert res.shadow_bounded
+    elevation = math.atan(scene.wall_height / (R * math.exp(float(res.params.log_shadow))))
+    assert abs(math.degrees(elevation - scene.elevation)) < 2.0
+
+
+def test_a_comparable_alternative_elsewhere_is_refused_as_ambiguous(shadowed_fit):
+    _, res = shadowed_fit
+    far = eqx.tree_at(lambda v: v.from_angle, res.params, res.params.from_angle + 0.5)
+    unit = res.noise**2 / res.first_cost  # one chi^2 as a cost ratio (tau = 1)
+    close = dataclasses.replace(res, alternatives=[(far, 1 + 0.5 * COMPARABLE_CHI2 * unit)])
+    worse = dataclasses.replace(res, alternatives=[(far, 1 + 2 * COMPARABLE_CHI2 * unit)])
+    same = dataclasses.replace(res, alternatives=[(res.params, 1 + 0.1 * unit)])
+    checked = ambiguity_checked(close, 1.0)
+    assert not checked.converged and checked.message.startswith("ambiguous")
+    assert ambiguity_checked(worse, 1.0).converged
+    assert ambiguity_checked(same, 1.0).converged  # the same light found twice
