@@ -24,7 +24,8 @@ def main():
     ap.add_argument("--json")
     args = ap.parse_args()
     t = time.perf_counter()
-    rows = population.run_population(args.scenes, args.seed, load_settings("roundtrip"))
+    done = lambda name: print(f"  {name} ({time.perf_counter() - t:.0f} s)", flush=True)  # noqa: E731
+    rows = population.run_population(args.scenes, args.seed, load_settings("roundtrip"), done)
     summary = population.summarize(rows)
     print(f"{args.scenes} scenes of population {args.seed} in {time.perf_counter() - t:.0f} s")
     print(population.table(summary))

@@ -106,6 +106,8 @@ def test_a_cavity_that_does_not_match_the_photo_is_reported(capsys, photo):
     ("[solver]\nrtoll = 1e-3\n", r"unknown key solver\.rtoll"),
     ("[solver]\nmax_steps = 'many'\n", r"solver\.max_steps must be int"),
     ("[solver\n", r"not valid TOML"),
+    ("[model]\nshadow_range = [1.0]\n", r"model\.shadow_range must be \[\] or \[low, high\]"),
+    ("[model]\nshadow_range = [2.0, 1.0]\n", r"0 < low < high, got \[2\.0, 1\.0\]"),
 ])
 def test_pipeline_files_are_checked(tmp_path, text, message):
     path = tmp_path / "p.toml"
@@ -137,6 +139,23 @@ def test_roundtrip_prints_truth_against_estimate(capsys, tmp_path):
     assert row["converged"] and row["position_error_px"] <= 1.5
     assert row["truth"]["xy"] == [12.0, 6.0]
     assert "cup" in text and text.splitlines()[-1].endswith("ok")
+
+
+def test_a_deep_cup_under_a_low_sun_is_right_with_its_elevation(capsys, tmp_path):
+    """model/scenes/sun-deep.toml (after issue 13's independent render): the rim's shadow
+    hides the first two orders and part of the third. The roundtrip pipeline's 3D window
+    finds the sun (truth: from 17.2 deg, parallel) and its elevation (17 deg; the
+    acceptance bound is 2 deg), from the third order alone."""
+    out = tmp_path / "rt.json"
+    code, _, err = run(capsys, "roundtrip", "sun-deep", "--json", out)
+    row = json.loads(out.read_text())["rows"][0]
+    assert code == 0, err
+    s, light = row["source"], row["light_3d"]
+    assert abs(s["from_deg"] - 17.2) < 0.5 and s["inverse_distance"] < 0.03
+    assert abs(s["from_deg"] - 17.2) < 3 * s["sigma"]["from_deg"]
+    assert light["orders_seen"] == [3]
+    assert abs(light["elevation_deg"] - 17.0) < 2.0
+    assert abs(light["elevation_deg"] - 17.0) < 3 * light["elevation_sigma_deg"]
 
 
 @pytest.mark.parametrize("family, message", [

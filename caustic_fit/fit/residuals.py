@@ -90,6 +90,8 @@ class FitProblem(eqx.Module):
         shadowed: whether the model draws only what the light's 3D window lets reach
             the plane (``caustic_fit.optics.lit``, with ``SourceParams.log_shadow``) or,
             as a plane seen with every order fully lit, all of it (static).
+        hold_shadow: the shadow held (no gradient): LM then solves the rest at a given
+            shadow (static).
     """
 
     wall: eqx.Module
@@ -103,6 +105,7 @@ class FitProblem(eqx.Module):
     frame_free: jax.Array
     bounces: int = eqx.field(static=True)
     shadowed: bool = eqx.field(static=True, default=False)
+    hold_shadow: bool = eqx.field(static=True, default=False)
 
 
 def cauchy(r, c):
@@ -127,7 +130,10 @@ def lit_weights(params, problem, model, wall=None, margin=0.0):
     by ``margin`` noise widths)."""
     wall = problem.wall if wall is None else wall
     width = 2 * jax.lax.stop_gradient(problem.noise)
-    return lit_weight(window(wall, params.source(wall), model), jnp.exp(params.log_shadow),
+    log_shadow = params.log_shadow
+    if problem.hold_shadow:
+        log_shadow = jax.lax.stop_gradient(log_shadow)
+    return lit_weight(window(wall, params.source(wall), model), jnp.exp(log_shadow),
                       width, margin * width)
 
 

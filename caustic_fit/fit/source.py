@@ -161,7 +161,8 @@ class SourceFitOptions:
         azimuths, inverse_distances: the start grid (``start_grid``), scored in one batch
             on ``score_points`` of the points (evenly thinned) with the Cauchy scale
             ``score_scale`` (fraction of the mean radius) and the coverage weight
-            ``score_coverage``; LM runs from the ``keep`` best that differ from each other.
+            ``score_coverage`` (per ``REFERENCE_SAMPLES`` samples of each order); LM
+            runs from the ``keep`` best that differ from each other.
         rtol, atol, max_steps: LM settings (the nearest-point assignment changes in
             jumps, so the last digits come slowly).
         shadows: the light's 3D shadows p (``caustic_fit.optics.lit``) scanned, in
@@ -192,7 +193,8 @@ class SourceFit:
 
     Attributes:
         params: the best ``SourceParams`` (``normalized``).
-        sigma: ``SourceParams`` of standard deviations (0 where held).
+        sigma: ``SourceParams`` of standard deviations (0 where held), inflated by the
+            residuals' correlation along the ridges (``correlation``).
         converged, message: the verdict; the message is "" when converged.
         cost, start_cost: at the end and at the grid start (both with the final priors).
         alternatives: (SourceParams, cost ratio) of the other solved starts whose cost is
@@ -210,6 +212,8 @@ class SourceFit:
             alternatives' cost ratios refer.
         shadow_bounded: whether the fit's cost bounds the shadow on both sides (then
             sigma.log_shadow is its sigma; else the photo does not tell it).
+        correlation: the factor (``correlation_factor`` of the residuals within the
+            Cauchy scale) by which the variances of independent rows were inflated.
     """
 
     params: SourceParams
@@ -227,6 +231,7 @@ class SourceFit:
     profile: tuple = (np.zeros(0), np.zeros(0))
     first_cost: float = float("nan")
     shadow_bounded: bool = False
+    correlation: float = 1.0
 
 
 def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int = 1,
@@ -274,6 +279,13 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     if shadowed:
         out, profile, more, bounded = _profiled(out, origin, problem, o, tight)
         steps += more
+    # Neighbouring ridge points share their noise: the sigmas of independent rows are
+    # inflated by the residuals' correlation along the ridges (only the points within
+    # the Cauchy scale: an outlier's offset is no noise).
+    d = np.asarray(out["distances"])[: len(points)]
+    tau = correlation_factor(d[np.abs(d) <= float(problem.robust_scale)])
+    out = dict(out, sigma=jax.tree_util.tree_map(lambda v: v * np.sqrt(tau), out["sigma"]),
+               covariance=np.asarray(out["covariance"]) * tau)
     params, sigma, final = out["value"], out["sigma"], float(out["cost"])
     failed = first["result"] if first["result"] != optx.RESULTS.successful else out["result"]
     converged, message = verdict(failed, final, float(out["origin_cost"]), (params, sigma))
@@ -291,7 +303,7 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
         steps=steps, noise=noise, covariance=np.asarray(out["covariance"]),
         distances=np.asarray(out["distances"])[: len(points)], problem=problem,
         profile=profile, first_cost=float(cost[best]),
-        shadow_bounded=bounded)
+        shadow_bounded=bounded, correlation=tau)
 
 
 def _differs(a, b):
@@ -299,6 +311,17 @@ def _differs(a, b):
     turn = abs(float(np.angle(np.exp(1j * float(a.from_angle - b.from_angle)))))
     return (abs(float(a.inverse_distance - b.inverse_distance)) > 0.02
             or turn > np.radians(1.0))
+
+
+# The scoring's coverage weight is per this many samples of each order: its rows are
+# summed over the samples, so with more samples the weight is scaled down to keep the
+# ranking's balance with the points (a finer model curve is no more evidence). The
+# fit's own coverage weight is taken as given (its dead zone keeps it off a good fit).
+REFERENCE_SAMPLES = 360
+
+
+def _per_sample(o):
+    return REFERENCE_SAMPLES / o.samples
 
 
 def _search(points, wall, bounces, o):
@@ -313,17 +336,32 @@ def _search(points, wall, bounces, o):
     few = points[np.linspace(0, len(points) - 1, min(len(points), o.score_points)).round()
                  .astype(int)] if len(points) else points
     scoring = make_problem(few, wall, bounces, o.samples, o.score_scale * radius,
-                           o.score_coverage, o.frame_sigma, noise=0.003 * radius,
-                           shadowed=bool(o.shadows))
-    starts, score = _scored(starts, scoring, o.shadows)
-    order = np.argsort(np.where(np.isfinite(score), score, np.inf))
+                           o.score_coverage * _per_sample(o), o.frame_sigma,
+                           noise=0.003 * radius, shadowed=bool(o.shadows))
+    starts, score, full = _scored(starts, scoring, o.shadows)
     # A second round on local grids about twice as many candidates (the same batch size,
     # so the same compiled scorer): it ranks the basins better than the grid's spacing
-    # lets the first round do, and the LM starts nearer their minima.
-    local = _local_grids(starts, _distinct(starts, order, 2 * o.keep))
-    local, score = _scored(local, scoring, o.shadows)
-    order = np.argsort(np.where(np.isfinite(score), score, np.inf))
-    return local, _distinct(local, order, o.keep)
+    # lets the first round do, and the LM starts nearer their minima. With the shadow
+    # scanned, half the candidates are the best of the model without the 3D window: on
+    # a coarse grid a thinly lit model fits anything a little and would crowd out the
+    # basin of a light that lights much (the search is then never narrower than the one
+    # without the window).
+    local = _local_grids(starts, _candidates(starts, score, full, 2 * o.keep))
+    local, score, full = _scored(local, scoring, o.shadows)
+    return local, _candidates(local, score, full, o.keep)
+
+
+def _candidates(starts, score, full, keep):
+    """Indices of the ``keep`` best distinct starts by ``score``; with ``full`` (the
+    scores with every bounce drawn in full), half of them (rounded up) by it instead."""
+    rank = lambda v: np.argsort(np.where(np.isfinite(v), v, np.inf))  # noqa: E731
+    if full is None:
+        return _distinct(starts, rank(score), keep)
+    picks = _distinct(starts, rank(full), -(-keep // 2))
+    for i in _distinct(starts, rank(score), keep):
+        if len(picks) < keep and i not in picks:
+            picks.append(i)
+    return picks
 
 
 @persistent
@@ -332,16 +370,19 @@ def _shadow_scores(starts, problem, log_shadows):
 
 
 def _scored(starts, scoring, shadows):
-    """(starts, costs (n,)): the starts scored; with ``shadows``, each start's shadow set
-    to the best of them for it (``shadow_costs``) and its cost that one's."""
+    """(starts, costs (n,), costs with every bounce drawn in full (n,) or None): the
+    starts scored; with ``shadows``, each start's shadow set to the best of them for it
+    (``shadow_costs``) and its cost that one's, and the costs of the model without the
+    3D window beside them."""
     if not shadows:
-        return starts, np.asarray(_start_costs(starts, scoring))
+        return starts, np.asarray(_start_costs(starts, scoring)), None
     logs = np.log(np.asarray(shadows, float))
     table = np.asarray(_shadow_scores(starts, scoring, jnp.asarray(logs)))
     table = np.where(np.isfinite(table), table, np.inf)
     pick = np.argmin(table, axis=1)
     starts = eqx.tree_at(lambda p: p.log_shadow, starts, logs[pick])
-    return starts, table[np.arange(len(pick)), pick]
+    drawn_in_full = np.asarray(_start_costs(starts, dataclasses.replace(scoring, shadowed=False)))
+    return starts, table[np.arange(len(pick)), pick], drawn_in_full
 
 
 def shadow_grid(low: float, high: float) -> tuple[float, ...]:
@@ -395,8 +436,8 @@ def _profiled(out, origin, problem, o, tight):
         steps = int(again["steps"])
         if float(again["cost"]) < float(out["cost"]):
             out = again
-    bounded, out = _shadow_told(out, problem)
-    return out, (grid, _shadow_costs(out["value"], problem, grid)), steps, bounded
+    bounded, out, more = _shadow_told(out, origin, problem, tight)
+    return out, (grid, _shadow_costs(out["value"], problem, grid)), steps + more, bounded
 
 
 # The ridges tell the shadow when they bound log p to within this sigma.
@@ -405,15 +446,19 @@ SHADOW_TOLD = 0.3
 PROFILE_SPAN, PROFILE_STEPS = 0.6, 121
 
 
-def _shadow_told(out, problem):
-    """Whether the ridges bound the shadow, and out with its sigma: the run of log p
-    about the fit over which the fit's cost (coverage included: a lit stretch of caustic
-    without ridge points is what bounds the window from one side, a ridge point beyond
-    its end from the other) stays within noise^2 (one unit of chi^2 before the
-    correlation factor) of its least, the rest held. Half that run is the sigma of
-    log p (put in the covariance, alone: its coupling to the others is left out). A run
-    that reaches either end of the span, or a sigma above ``SHADOW_TOLD``, does not
-    bound it: then the sigma is 0 and the shadow is not reported.
+def _shadow_told(out, origin, problem, tight):
+    """Whether the ridges bound the shadow, and out with its sigma and covariance.
+
+    First the run of log p about the fit over which the fit's cost (coverage included:
+    a lit stretch of caustic without ridge points bounds the window from one side, a
+    ridge point beyond its end from the other) stays within noise^2 (one unit of chi^2
+    before the correlation factor) of its least, the rest held; half of it is a first
+    sigma. Then the rest is solved again with the shadow held at log p +- sigma: where
+    that cost still rises by less than noise^2 the sigma is doubled (twice at most), and
+    the rest's change across +-sigma is its covariance with log p (the light's inverse
+    distance moves the window's edges too, so the two trade off). A run that reaches
+    either end of the span, or a sigma above ``SHADOW_TOLD``, does not bound it: then
+    log p's sigma is 0 and the shadow is not reported.
     """
     centre = float(out["value"].log_shadow)
     logs = centre + np.linspace(-PROFILE_SPAN, PROFILE_SPAN, PROFILE_STEPS)
@@ -427,15 +472,31 @@ def _shadow_told(out, problem):
     hi = best
     while hi < len(ok) - 1 and ok[hi + 1]:
         hi += 1
-    step = logs[1] - logs[0]
-    sigma = max(0.5 * (logs[hi] - logs[lo]), step / 2)
-    bounded = lo > 0 and hi < len(ok) - 1 and sigma < SHADOW_TOLD
+    sigma = max(0.5 * (logs[hi] - logs[lo]), logs[1] - logs[0])
+    bounded = lo > 0 and hi < len(ok) - 1
     cov = np.array(out["covariance"], float)
     cov[-1, :] = cov[:, -1] = 0.0  # log_shadow, the last leaf of SourceParams
-    cov[-1, -1] = sigma**2 if bounded else 0.0
+    steps = 0
+    if bounded:
+        held = dataclasses.replace(problem, hold_shadow=True)
+        flat = lambda v: np.asarray(jax.flatten_util.ravel_pytree(v)[0])  # noqa: E731
+        for _ in range(3):
+            sides = [_source_solve(_with_shadow(out["value"], centre + d), origin, held, *tight)
+                     for d in (-sigma, sigma)]
+            steps += sum(int(t["steps"]) for t in sides)
+            rise = min(float(t["cost"]) for t in sides) - float(out["cost"])
+            if rise >= float(problem.noise) ** 2 or sigma > SHADOW_TOLD:
+                break
+            sigma *= 2
+        slope = (flat(sides[1]["value"]) - flat(sides[0]["value"])) / (2 * sigma)
+        slope[-1] = 1.0
+        cov = cov + sigma**2 * np.outer(slope, slope)
+        bounded = sigma < SHADOW_TOLD
+    if not bounded:
+        cov[-1, :] = cov[:, -1] = 0.0
     unravel = jax.flatten_util.ravel_pytree(out["value"])[1]
     sigma_tree = unravel(jnp.asarray(np.sqrt(np.clip(np.diag(cov), 0, None))))
-    return bool(bounded), dict(out, covariance=cov, sigma=sigma_tree)
+    return bool(bounded), dict(out, covariance=cov, sigma=sigma_tree), steps
 
 
 def correlation_factor(residuals: Float[ArrayLike, " P"], max_lag: int = 30) -> float:

@@ -21,7 +21,6 @@ from caustic_fit.fit.residuals import nearest_orders
 from caustic_fit.fit.source import (
     SourceFit,
     SourceFitOptions,
-    correlation_factor,
     fit_source,
     shadow_grid,
 )
@@ -46,7 +45,7 @@ class PhotoFit:
         photo: the photo's name as given. lum: (H, W) float32 linear luminance.
         measurement: the ``Measurement`` (outline, plane map, ridges, points).
         wall: the model's wall. bounces: bounces in the model.
-        fit: the ``SourceFit``, its sigmas inflated by the residuals' correlation.
+        fit: the ``SourceFit`` (its sigmas inflated by the residuals' correlation).
         residual_px: (P,) signed distances of the points to the fitted caustics, px.
         reflectivity: the reflectivity table or None. doc: the JSON document.
     """
@@ -126,13 +125,7 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
         # Ridge points that no caustic of the model passes through: edges, glints, noise.
         raise RunError(f"no caustic ridges found: only {int(inlier.sum())} of {len(d)} ridge "
                        "points lie on the best-fitting model caustic")
-    # Neighbouring ridge points share their noise: the sigmas of independent rows are
-    # inflated by the residuals' correlation along the ridges (only the inliers: an
-    # outlier's offset is no noise).
-    tau = correlation_factor(d[inlier])
-    res = dataclasses.replace(
-        res, sigma=jax.tree_util.tree_map(lambda v: v * math.sqrt(tau), res.sigma),
-        covariance=res.covariance * tau)
+    tau = res.correlation
     res = ambiguity_checked(res, tau)
     refl = None
     if reflectivity and settings.reflectivity.enabled:

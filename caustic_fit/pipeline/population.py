@@ -20,8 +20,8 @@ from caustic_fit.photo.calibration import Camera
 from caustic_fit.pipeline.roundtrip import angle_error, trip
 from caustic_fit.render import camera_matrix, parse_scene
 
-__all__ = ["BOUNDS", "CATEGORIES", "RANGES", "draw_scene", "judge", "run_population",
-           "summarize", "table"]
+__all__ = ["BOUNDS", "CATEGORIES", "RANGES", "draw_scene", "judge", "light_error",
+           "run_population", "summarize", "table"]
 
 R = 40.0  # mm: the walls' mean size (the caustic is scale-free; the camera sets the px)
 
@@ -165,6 +165,24 @@ def judge(row: dict, inside: bool) -> tuple[str, dict, dict]:
     return ("imprecise" if all(abs(v) <= 3 for v in z.values()) else "wrong"), err, z
 
 
+def light_error(row: dict) -> dict | None:
+    """The light's 3D report of a round-trip row against the truth: the sun's elevation
+    error (deg) or the lamp's height error (fraction of the truth), with the sigma, where
+    the fit reported one; None where it did not (the report's reason is kept)."""
+    light = row.get("light_3d")
+    if not light:
+        return None
+    t = row["truth"]
+    out = {"reason": light["reason"], "orders_seen": light["orders_seen"]}
+    if light["elevation_deg"] is not None and t["elevation_deg"] is not None:
+        out.update(elevation_error_deg=light["elevation_deg"] - t["elevation_deg"],
+                   elevation_sigma_deg=light["elevation_sigma_deg"])
+    if light["height"] is not None and t["height"] is not None:
+        out.update(height_error=light["height"] / t["height"] - 1,
+                   height_sigma=light["height_sigma"] / t["height"])
+    return out
+
+
 def _camera_of(scene):
     """The ``Camera`` of a pinhole scene (its calibration, as a user would have it)."""
     K, dist, _, _ = camera_matrix(scene.camera)
@@ -189,7 +207,8 @@ def run_population(n: int, seed: int, settings, done=None) -> list[dict]:
         status, err, z = judge(row, "lamp inside" in cats)
         rows.append({"name": name, "categories": cats, "status": status, "error": err,
                      "error_sigma": z, "reason": row.get("error") or row.get("message"),
-                     "truth": row["truth"], "source": row.get("source")})
+                     "truth": row["truth"], "source": row.get("source"),
+                     "light_3d": light_error(row)})
         if done is not None:
             done(name)
     return rows
@@ -210,8 +229,19 @@ def summarize(rows: list[dict]) -> dict:
                             for c in CATEGORIES},
             "within_1_sigma": float(np.mean([v <= 1 for v in z])) if z else None,
             "within_2_sigma": float(np.mean([v <= 2 for v in z])) if z else None,
+            "light_3d": _light_summary(rows),
             "worst_wrong_sigma": max((max(map(abs, r["error_sigma"].values()), default=0.0)
                                       for r in rows if r["status"] == "wrong"), default=None)}
+
+
+def _light_summary(rows):
+    """Of the right answers that reported the light's elevation or height: how many, and
+    how many within 2 deg (the sun) or 5% (a lamp)."""
+    light = [r["light_3d"] for r in rows if r["status"] == "right" and r.get("light_3d")]
+    sun = [abs(v["elevation_error_deg"]) for v in light if "elevation_error_deg" in v]
+    lamp = [abs(v["height_error"]) for v in light if "height_error" in v]
+    return {"elevations": len(sun), "elevations_within_2_deg": sum(e <= 2 for e in sun),
+            "heights": len(lamp), "heights_within_5_percent": sum(e <= 0.05 for e in lamp)}
 
 
 def table(summary: dict) -> str:
@@ -223,6 +253,12 @@ def table(summary: dict) -> str:
         if c["scenes"]:
             lines.append(f"{name:<14} {c['scenes']:>6} {c['right']:>6} {c['imprecise']:>9} "
                          f"{c['refused']:>7} {c['wrong']:>6}")
+    light = summary.get("light_3d")
+    if light and (light["elevations"] or light["heights"]):
+        lines.append(f"the light in 3D, of the right answers: {light['elevations_within_2_deg']} "
+                     f"of {light['elevations']} elevations within 2 deg, "
+                     f"{light['heights_within_5_percent']} of {light['heights']} lamp heights "
+                     "within 5%")
     z1, z2 = summary["within_1_sigma"], summary["within_2_sigma"]
     if z1 is not None:
         lines.append(f"right answers' errors within 1 sigma {100 * z1:.0f}%, "

@@ -34,9 +34,11 @@ def truth_of(scene):
     q = 0.0 if scene.is_parallel else float(src.inverse_distance(wall))
     xy = None if scene.is_parallel else [float(v) for v in np.asarray(src.position)]
     radius = float(wall.mean_radius())
+    shadow = shadow_of(q, radius, scene.wall_height, scene.height, scene.elevation)
     return {"from_deg": math.degrees(float(src.from_angle(wall))), "inverse_distance": q,
             "xy": xy, "reflectivity": scene.reflectivity,
-            "shadow": shadow_of(q, radius, scene.wall_height, scene.height, scene.elevation),
+            # a lamp at or below the rim has no finite shadow: nothing clips its light
+            "shadow": shadow if math.isfinite(shadow) else None,
             "elevation_deg": None if scene.elevation is None else math.degrees(scene.elevation),
             "height": scene.height, "rim_height": scene.wall_height}
 
