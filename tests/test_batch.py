@@ -19,7 +19,7 @@ import pytest
 
 from caustic_fit import pipeline, render
 from caustic_fit.cli import main
-from caustic_fit.cli.batch import exit_code
+from caustic_fit.cli.batch import exit_code, report_failure
 from caustic_fit.pipeline.batch import EstimateJob, expand_photos, run_photo
 from caustic_fit.records import read_jsonl
 
@@ -214,3 +214,16 @@ def test_resume_redoes_the_photos_when_the_settings_change(batch, tmp_path, caps
     assert main([*argv, "--resume", "--gamma", "linear"]) == 2
     assert "resume:" not in capsys.readouterr().err  # another transfer curve: redone
     assert len(read_jsonl(jsonl)) == 4
+
+
+def test_an_ambiguous_fit_exits_1_and_says_so(capsys):
+    """An answer refused as ambiguous (``pipeline.estimate.ambiguity_checked``) is a
+    failed photo with its own status and line, not a fit that did not converge."""
+    message = ("ambiguous: two lights fit the ridges comparably (from_deg 10.0, "
+               "inverse_distance 1.600; from_deg 190.0, inverse_distance 0.000)")
+    doc = {"photo": "cup.png", "status": "ambiguous", "exit_code": 1,
+           "fit": {"converged": False, "ambiguous": True, "message": message}}
+    assert exit_code(doc) == 1
+    report_failure(doc)
+    err = capsys.readouterr().err
+    assert err == f"caustic-fit: failed: cup.png: {message}\n"

@@ -92,11 +92,11 @@ def _duration(seconds):
 
 def exit_code(doc):
     """The exit code a photo's document stands for: 0 ok; 1 the work failed, the fit did
-    not converge, or its overlay was not written; 2 bad input."""
+    not converge or is ambiguous, or its overlay was not written; 2 bad input."""
     status = doc.get("status")
     if status == "error":
         return 2
-    if status in ("failed", "not converged"):
+    if status in ("failed", "not converged", "ambiguous"):
         return 1
     overlay = doc.get("overlay")
     return 1 if overlay and overlay.get("error") else 0
@@ -115,6 +115,8 @@ def report_failure(doc):
     elif doc.get("overlay") and doc["overlay"]["error"]:
         print(f"{PROG}: failed: {photo}: the overlay {doc['overlay']['path']} was not "
               f"written ({doc['overlay']['error']}); the fit is kept", file=sys.stderr)
+    elif doc["fit"].get("ambiguous"):
+        print(f"{PROG}: failed: {photo}: {doc['fit']['message']}", file=sys.stderr)
     else:
         print(f"{PROG}: failed: {photo}: the fit did not converge: "
               f"{doc['fit']['message']}", file=sys.stderr)

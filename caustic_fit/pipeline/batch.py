@@ -172,7 +172,7 @@ def run_photo(job: EstimateJob, path: str, photo: str | None = None) -> dict:
 
     Returns:
         The photo's JSON document (see the README) with "photo", "key" (``photo_key``),
-        "job" (``job_digest``) and "status": "ok", "not converged", "failed" (the work
+        "job" (``job_digest``) and "status": "ok", "not converged", "ambiguous", "failed" (the work
         failed) or "error" (bad input); where it failed, "error" (the reason) and
         "error_type" (the exception's class). An overlay that could not be written is
         reported in "overlay" and the fit kept.
@@ -185,7 +185,8 @@ def run_photo(job: EstimateJob, path: str, photo: str | None = None) -> dict:
     except Exception as err:  # one photo never stops a batch, whatever went wrong
         status, reason = _failure(err)
         return {**head, "status": status, "error": reason, "error_type": type(err).__name__}
-    status = "ok" if doc["fit"]["converged"] else "not converged"
+    status = ("ok" if doc["fit"]["converged"] else
+              "ambiguous" if doc["fit"].get("ambiguous") else "not converged")
     return {**doc, **head, "status": status}
 
 
