@@ -139,6 +139,9 @@ def test_roundtrip_prints_truth_against_estimate(capsys, tmp_path):
     assert row["converged"] and row["position_error_px"] <= 1.5
     assert row["truth"]["xy"] == [12.0, 6.0]
     assert "cup" in text and text.splitlines()[-1].endswith("ok")
+    # The lamp is below the rim: nothing clips its light, and the faint end of the third
+    # order must not be read as a window's edge (it once gave a height of 80 +- 0.4 mm).
+    assert row["light_3d"]["height"] is None and "rim's shadow" in row["light_3d"]["reason"]
 
 
 def test_a_deep_cup_under_a_low_sun_is_right_with_its_elevation(capsys, tmp_path):

@@ -25,6 +25,7 @@ from caustic_fit.optics.wall import Circle
 
 __all__ = ["FRAME_FREE", "UNLIT_COST", "FitProblem", "SourceParams", "cauchy", "data_rows",
            "distances", "lit_weights", "make_problem", "nearest_orders", "noise_scale",
+           "rim_shadow_seen",
            "prior_rows", "residuals", "shadow_costs"]
 
 # Frame flags (shift x, shift y, rotation, log scale): 1 free, 0 held.
@@ -335,6 +336,24 @@ def shadow_costs(params, problem, log_shadows):
                 + problem.coverage_weight * jnp.sum(jnp.where(lit, coverage, 0.0)))
 
     return jax.lax.map(one, log_shadows)
+
+
+@eqx.filter_jit
+def rim_shadow_seen(params, problem):
+    """Whether the ridges reach the near end of the light's window (the rim's shadow on
+    the plane): some lit, drawn sample with a ridge point within 3 noise widths of it
+    lies within 5 edge widths of path after the window opens. A light inside has no such
+    end (its window opens at the lamp)."""
+    wall = problem.wall
+    source = params.source(wall)
+    model = caustics(wall, source, problem.theta1, problem.bounces)
+    win = window(wall, source, model)
+    lo, _ = win.bounds(jnp.exp(params.log_shadow))
+    _, coverage, _ = distances(params, problem)
+    seen = (model.drawn & (lit_weights(params, problem, model) > 0.5)
+            & (coverage.reshape(model.drawn.shape) == 0))
+    near = (win.path - lo[None]) < 10 * problem.noise
+    return jnp.any(seen & near & (win.start > 0)[None])
 
 
 @eqx.filter_jit

@@ -17,7 +17,7 @@ from jaxtyping import Float
 
 from caustic_fit.errors import RunError
 from caustic_fit.fit.reflectivity import ReflectivityOptions, estimate_reflectivity
-from caustic_fit.fit.residuals import nearest_orders
+from caustic_fit.fit.residuals import nearest_orders, rim_shadow_seen
 from caustic_fit.fit.source import (
     SourceFit,
     SourceFitOptions,
@@ -225,6 +225,13 @@ def light_3d_doc(res: SourceFit, wall, rim_height, inlier) -> dict | None:
         doc["reason"] = "the light's shadow lies at the end of the range scanned"
         return doc
     doc.update(shadow=p, log_shadow_sigma=sigma)
+    if not bool(rim_shadow_seen(res.params, res.problem)):
+        # The window's far end (rays that meet the wall at the rim) looks like an order
+        # fading out; only the rim's shadow, its near end, is evidence of the light's
+        # height that nothing else in a photo mimics.
+        doc["reason"] = ("the ridges do not reach the rim's shadow: the light's height is "
+                         "not told from a bounce order fading out")
+        return doc
     if rim_height is None:
         doc["reason"] = "the rim's height is not given: the shadow alone is reported"
         return doc
