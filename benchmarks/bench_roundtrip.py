@@ -53,9 +53,12 @@ def summary(rows):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--pipeline", help="settings overriding pipelines/roundtrip.toml "
+                    "(pipelines/light-3d.toml: the light's 3D window)")
     args = ap.parse_args()
     scenes = sorted((specs.data_dir("model") / "scenes" / "roundtrip").glob("*.toml"))
-    rows = roundtrip.run(scenes, pipeline.load_settings("roundtrip"), repeats=args.repeats)
+    rows = roundtrip.run(scenes, pipeline.load_settings("roundtrip", args.pipeline),
+                         repeats=args.repeats)
     print(roundtrip.table(rows))
     print(summary(rows))
 

@@ -13,6 +13,7 @@ import pytest
 from caustic_fit import pipeline, render
 from caustic_fit.cli import main
 from caustic_fit.errors import InputError
+from caustic_fit.specs import data_dir
 
 # The interior-lamp benchmark scene (R = 260 px, 600 x 600 px, three bounces), with
 # fewer rays: enough for a ridge scatter of a few tenths of a px.
@@ -22,6 +23,10 @@ SCENE = {
     "optics": {"reflectivity": 0.85, "bounces": 3}, "scene": {"wall_height": 70.0},
     "camera": {"kind": "orthographic", "width": 600, "height": 600, "px_per_mm": 6.5},
     "render": {"rays": 12_000_000, "seed": 1}}
+
+
+# The pipeline override with the light's 3D window.
+LIGHT_3D = data_dir("pipelines") / "light-3d.toml"
 
 
 def run(capsys, *argv):
@@ -133,7 +138,8 @@ def test_roundtrip_prints_truth_against_estimate(capsys, tmp_path):
                   for k, v in values.items()]
     scene.write_text("\n".join(lines) + "\n")
     out = tmp_path / "rt.json"
-    code, text, err = run(capsys, "roundtrip", scene, "--rays", 8_000_000, "--json", out)
+    code, text, err = run(capsys, "roundtrip", scene, "--rays", 8_000_000, "--json", out,
+                          "--pipeline", LIGHT_3D)
     assert code == 0, err
     row = json.loads(out.read_text())["rows"][0]
     assert row["converged"] and row["position_error_px"] <= 1.5
@@ -146,11 +152,11 @@ def test_roundtrip_prints_truth_against_estimate(capsys, tmp_path):
 
 def test_a_deep_cup_under_a_low_sun_is_right_with_its_elevation(capsys, tmp_path):
     """model/scenes/sun-deep.toml (after issue 13's independent render): the rim's shadow
-    hides the first two orders and part of the third. The roundtrip pipeline's 3D window
-    finds the sun (truth: from 17.2 deg, parallel) and its elevation (17 deg; the
+    hides the first two orders and part of the third. The light's 3D window
+    (pipelines/light-3d.toml) finds the sun (truth: from 17.2 deg, parallel) and its elevation (17 deg; the
     acceptance bound is 2 deg), from the third order alone."""
     out = tmp_path / "rt.json"
-    code, _, err = run(capsys, "roundtrip", "sun-deep", "--json", out)
+    code, _, err = run(capsys, "roundtrip", "sun-deep", "--json", out, "--pipeline", LIGHT_3D)
     row = json.loads(out.read_text())["rows"][0]
     assert code == 0, err
     s, light = row["source"], row["light_3d"]
