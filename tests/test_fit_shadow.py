@@ -30,9 +30,11 @@ BASE = {"cavity": {"kind": "circle", "radius": R}, "optics": {"reflectivity": 0.
 # outside.
 SCENES = [
     ({"kind": "parallel", "from_deg": 17.2, "elevation_deg": 17.0}, 60.0, 3),
-    ({"kind": "parallel", "from_deg": -120.0, "elevation_deg": 40.0}, 25.0, 2),
+    pytest.param(({"kind": "parallel", "from_deg": -120.0, "elevation_deg": 40.0}, 25.0, 2),
+                 marks=pytest.mark.slow),
     ({"kind": "point", "x": 8.0, "y": -5.0, "height": 70.0}, 40.0, 2),
-    ({"kind": "point", "x": -90.0, "y": 40.0, "height": 80.0}, 30.0, 2),
+    pytest.param(({"kind": "point", "x": -90.0, "y": 40.0, "height": 80.0}, 30.0, 2),
+                 marks=pytest.mark.slow),
 ]
 
 
@@ -46,9 +48,9 @@ def _points(tables, bounces, n=700, seed=3):
     return scene, clean[pick] + rng.normal(0, 0.03, (len(pick), 2))
 
 
-@pytest.fixture(scope="module", params=range(len(SCENES)))
+@pytest.fixture(scope="module", params=SCENES)
 def shadowed_fit(request):
-    source, height, bounces = SCENES[request.param]
+    source, height, bounces = request.param
     tables = {**BASE, "source": source, "scene": {"wall_height": height},
               "optics": {"reflectivity": 0.9, "bounces": bounces}}
     scene, points = _points(tables, bounces)

@@ -366,7 +366,9 @@ def _candidates(starts, score, full, keep):
 
 @persistent
 def _shadow_scores(starts, problem, log_shadows):
-    return jax.vmap(lambda y: shadow_costs(y, problem, log_shadows))(starts)
+    # mapped in batches, not vmapped whole: each start holds a table of points by samples
+    # for every shadow, and 192 of them at once took gigabytes
+    return jax.lax.map(lambda y: shadow_costs(y, problem, log_shadows), starts, batch_size=16)
 
 
 def _scored(starts, scoring, shadows):
