@@ -78,16 +78,16 @@ def _source_solve(y0, origin, problem, rtol, atol, max_steps):
 
 
 def start_grid(azimuths: int = 24,
-               inverse_distances: tuple[float, ...] = (0.0, 0.4, 0.8, 1.25, 1.7, 2.4, 3.5, 6.0),
-               shadows: tuple[float, ...] = (1.0,)) -> SourceParams:
-    """A batched SourceParams over the (from_angle, inverse_distance, shadow) grid."""
+               inverse_distances: tuple[float, ...] = (0.0, 0.4, 0.8, 1.25, 1.7, 2.4, 3.5, 6.0)
+               ) -> SourceParams:
+    """A batched SourceParams over the (from_angle, inverse_distance) grid (shadow p = 1:
+    ``_scored`` sets each start's own where the shadow is scanned)."""
     a = np.linspace(-np.pi, np.pi, azimuths, endpoint=False)
-    aa, qq, ss = np.meshgrid(a, np.asarray(inverse_distances, float),
-                             np.log(np.asarray(shadows, float)), indexing="ij")
+    aa, qq = np.meshgrid(a, np.asarray(inverse_distances, float), indexing="ij")
     n = aa.size
     # numpy leaves: taking one start is then no jax operation of its own (nor a compile)
     return SourceParams(aa.ravel(), qq.ravel(), np.zeros((n, 2)), np.zeros(n), np.zeros(n),
-                        ss.ravel())
+                        np.zeros(n))
 
 
 def _distinct(starts, order, keep, angle=np.radians(20), q=0.3):
@@ -206,8 +206,9 @@ class SourceFit:
         covariance: in the order of ``ravel_pytree(params)``.
         distances: (P,) signed distances of the points to the fitted caustics, length.
         problem: the ``FitProblem`` of the last pass.
-        profile: (shadows (S,), costs (S,)): the fit's cost over the light's shadow p with
-            the rest held at the fit (empty arrays without ``options.shadows``).
+        profile: (shadows (S,), costs (S,)): the chamfer cost over the light's shadow p
+            where the shadow was placed, the rest held (empty arrays without
+            ``options.shadows``).
         first_cost: the best start's cost after its loose solve, to which the
             alternatives' cost ratios refer.
         shadow_bounded: whether the fit's cost bounds the shadow on both sides (then
@@ -419,8 +420,8 @@ def _profiled(out, origin, problem, o, tight):
     a gradient only within a few noise widths of where the ridges end, so LM must start
     that close).
 
-    Returns (out, (grid, costs), LM steps added, bounded): the profile is the fit's cost
-    over ``o.shadows`` with the rest held at the end; ``bounded``: whether the ridges
+    Returns (out, (grid, costs), LM steps added, bounded): the profile is the chamfer
+    cost over ``o.shadows`` at the placement; ``bounded``: whether the ridges
     tell the shadow (``_shadow_told``).
     """
     grid = np.asarray(o.shadows, float)
@@ -439,7 +440,7 @@ def _profiled(out, origin, problem, o, tight):
         if float(again["cost"]) < float(out["cost"]):
             out = again
     bounded, out, more = _shadow_told(out, origin, problem, tight)
-    return out, (grid, _shadow_costs(out["value"], problem, grid)), steps + more, bounded
+    return out, (grid, costs), steps + more, bounded
 
 
 # The ridges tell the shadow when they bound log p to within this sigma.
