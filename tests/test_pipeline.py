@@ -113,6 +113,7 @@ def test_a_cavity_that_does_not_match_the_photo_is_reported(capsys, photo):
     ("[solver\n", r"not valid TOML"),
     ("[model]\nshadow_range = [1.0]\n", r"model\.shadow_range must be \[\] or \[low, high\]"),
     ("[model]\nshadow_range = [2.0, 1.0]\n", r"0 < low < high, got \[2\.0, 1\.0\]"),
+    ("[extraction]\nbias_sigma_px = -1\n", r"extraction\.bias_sigma_px must be in \[0, 10\], got -1\.0"),
 ])
 def test_pipeline_files_are_checked(tmp_path, text, message):
     path = tmp_path / "p.toml"

@@ -9,11 +9,12 @@ solve (``_source_core``, its trace kept across processes by ``caustic_fit.persis
 reused for every start and for the second pass that reweights the priors. Uncertainty:
 s^2 (J^T J)^-1 from the Jacobian of the point and prior rows at the optimum, s^2 the
 robust residual variance, inflated by the residuals' correlation along the ridges
-(``correlation_factor``).
+(``correlation_factor``), plus what a systematic offset of each bounce order's ridge
+points along its caustic's normal would move (``ridge_bias_covariance``).
 """
 
 __all__ = ["SourceFit", "SourceFitOptions", "correlation_factor", "fit_source", "normalized",
-           "shadow_grid", "start_grid"]
+           "ridge_bias_covariance", "shadow_grid", "start_grid"]
 
 import dataclasses
 
@@ -31,6 +32,7 @@ from caustic_fit.fit.residuals import (
     data_rows,
     distances,
     make_problem,
+    nearest_orders,
     noise_scale,
     residuals,
     shadow_costs,
@@ -165,10 +167,18 @@ class SourceFitOptions:
             runs from the ``keep`` best that differ from each other.
         rtol, atol, max_steps: LM settings (the nearest-point assignment changes in
             jumps, so the last digits come slowly).
+        polish_scale: the polish's Cauchy scale, in robust sigmas (1.4826 times the
+            median absolute distance) of the points from the best loose solve; never
+            above ``robust_scale``. 0 keeps ``robust_scale``.
         shadows: the light's 3D shadows p (``caustic_fit.optics.lit``) scanned, in
             increasing order (``shadow_grid``): each start is scored at its best of them,
             and the fit's p is profiled over them (``fit_source``); () draws every bounce
             in full (no 3D window).
+        ridge_bias: sigma (length units) of a systematic offset of each bounce order's
+            ridge points along the caustic's normal, the same along the whole order and
+            independent between orders (what the extraction's bias correction leaves);
+            its effect on the parameters (``ridge_bias_covariance``) is added to their
+            covariance. 0: noise only.
     """
 
     samples: int = 720
@@ -185,6 +195,8 @@ class SourceFitOptions:
     atol: float = 1e-8
     max_steps: int = 200
     shadows: tuple[float, ...] = ()
+    ridge_bias: float = 0.0
+    polish_scale: float = 5.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -271,6 +283,13 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     radius = float(wall.mean_radius())
     noise = max(float(first["noise"]), 1e-9 * radius)
     problem = eqx.tree_at(lambda p: p.noise, problem, jnp.asarray(noise))
+    if o.polish_scale:
+        # Ridge points of what the model does not draw (another order, a shadow's edge)
+        # lie a few px off: within the search's Cauchy scale they still pull the light.
+        d = np.asarray(first["distances"])[: len(points)]
+        spread = 1.4826 * float(np.median(np.abs(d)))
+        c = min(float(problem.robust_scale), max(o.polish_scale * spread, 1e-9 * radius))
+        problem = eqx.tree_at(lambda p: p.robust_scale, problem, jnp.asarray(c))
     tight = (jnp.asarray(o.rtol), jnp.asarray(o.atol), o.max_steps)
     origin = take(starts, chosen[best])
     out = _source_solve(first["value"], origin, problem, *tight)
@@ -287,6 +306,8 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     tau = correlation_factor(d[np.abs(d) <= float(problem.robust_scale)])
     out = dict(out, sigma=jax.tree_util.tree_map(lambda v: v * np.sqrt(tau), out["sigma"]),
                covariance=np.asarray(out["covariance"]) * tau)
+    if o.ridge_bias > 0:
+        out = _with_ridge_bias(out, problem, o.ridge_bias)
     params, sigma, final = out["value"], out["sigma"], float(out["cost"])
     failed = first["result"] if first["result"] != optx.RESULTS.successful else out["result"]
     converged, message = verdict(failed, final, float(out["origin_cost"]), (params, sigma))
@@ -305,6 +326,51 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
         distances=np.asarray(out["distances"])[: len(points)], problem=problem,
         profile=profile, first_cost=float(cost[best]),
         shadow_bounded=bounded, correlation=tau)
+
+
+@eqx.filter_jit
+def ridge_bias_covariance(params: SourceParams, problem: FitProblem) -> jax.Array:
+    """(F, F) the covariance of the parameters (in the order of ``ravel_pytree(params)``)
+    that a unit-sigma offset of each bounce order's ridge points along the model caustic's
+    normal would cause, the orders' offsets independent: sum over k of g_k g_k^T, g_k the
+    least-squares response -(J^T J)^+ J^T dr_k of the data rows' Jacobian J to dr_k, the
+    rows' change when the points nearest order k move a unit along their normals.
+
+    The ridge extraction corrects a fold's one-sided profile, but what it leaves is not
+    noise: it is common to a whole order (the same PSF, the same profile), and averaging
+    over a thousand points does not shrink it.
+    """
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+
+    def rows(v, points):
+        return data_rows(unravel(v), eqx.tree_at(lambda p: p.points, problem, points))
+
+    jac = jax.jacfwd(rows)(flat, problem.points)
+    # A point's signed distance changes by its normal's component of its motion: the
+    # gradient of the distances' sum in the points is each point's unit normal.
+    normal = jax.grad(lambda x: jnp.sum(
+        distances(params, eqx.tree_at(lambda p: p.points, problem, x))[0]))(problem.points)
+    order = nearest_orders(params, problem)
+    solve = jnp.linalg.pinv(jac.T @ jac) @ jac.T
+
+    def response(k):
+        move = normal * (order == k)[:, None]
+        _, change = jax.jvp(lambda x: rows(flat, x), (problem.points,), (move,))
+        return -solve @ change
+
+    g = jax.vmap(response)(jnp.arange(1, problem.bounces + 1))
+    return g.T @ g
+
+
+def _with_ridge_bias(out, problem, bias):
+    """``out`` (a solve's dict) with ``ridge_bias_covariance`` at sigma ``bias`` added to
+    its covariance and, in quadrature, to its sigmas."""
+    extra = bias**2 * np.asarray(ridge_bias_covariance(out["value"], problem))
+    _, unravel = jax.flatten_util.ravel_pytree(out["value"])
+    add = unravel(jnp.asarray(np.diag(extra)))
+    sigma = jax.tree_util.tree_map(lambda s, e: np.sqrt(np.asarray(s) ** 2 + np.asarray(e)),
+                                   out["sigma"], add)
+    return dict(out, sigma=sigma, covariance=np.asarray(out["covariance"]) + extra)
 
 
 def _differs(a, b):

@@ -73,18 +73,21 @@ class PhotoFit:
         return self.measurement.points
 
 
-def fit_options(settings, wall):
-    """The ``SourceFitOptions`` of a pipeline's ``Settings`` for ``wall``."""
+def fit_options(settings, wall, scale_px=None):
+    """The ``SourceFitOptions`` of a pipeline's ``Settings`` for ``wall``; with the plane's
+    scale ``scale_px`` (px per length unit), the ridges' systematic offset
+    (``bias_sigma_px``) in its units (else none)."""
     s, st, so, r, fr = (settings.model, settings.starts, settings.solver, settings.robust,
                         settings.frame)
     return SourceFitOptions(
         samples=s.samples, robust_scale=r.scale * float(wall.mean_radius()),
-        coverage_weight=r.coverage_weight,
+        coverage_weight=r.coverage_weight, polish_scale=r.polish_scale,
         frame_sigma=(fr.shift_sigma, math.radians(fr.rotation_sigma_deg), fr.scale_sigma),
         azimuths=st.azimuths, inverse_distances=st.inverse_distances, keep=st.keep,
         score_scale=st.score_scale, score_coverage=st.score_coverage_weight,
         rtol=so.rtol, atol=so.atol, max_steps=so.max_steps,
-        shadows=shadow_grid(*s.shadow_range) if s.shadow_range else ())
+        shadows=shadow_grid(*s.shadow_range) if s.shadow_range else (),
+        ridge_bias=settings.extraction.bias_sigma_px / scale_px if scale_px else 0.0)
 
 
 def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Settings,
@@ -116,8 +119,8 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
     """
     bounces = settings.model.bounces if bounces is None else int(bounces)
     m = measure(lum, wall, settings, outline, similarity, camera)
-    res = fit_source(m.points, wall, bounces, fit_options(settings, wall))
     scale = px_per_unit(m.plane_map)
+    res = fit_source(m.points, wall, bounces, fit_options(settings, wall, scale))
     d = res.distances * scale
     inlier = np.abs(d) <= settings.robust.scale * float(wall.mean_radius()) * scale
     few = inlier.sum() < max(10, settings.extraction.min_inlier_fraction * len(d))

@@ -46,6 +46,7 @@ RANGES = {
     "extraction.min_length_px": Range(0),
     "extraction.max_points": Range(10, limit=1_000_000),  # < 10: "no caustic ridges"
     "extraction.min_inlier_fraction": Range(0, high=1),
+    "extraction.bias_sigma_px": Range(0, high=10),
     "model.bounces": Range(1, limit=MAX_BOUNCES),
     "model.samples": Range(8, limit=MAX_SAMPLES),
     "model.shadow_range": Range(0, high=2),
@@ -59,6 +60,7 @@ RANGES = {
     "solver.max_steps": Range(1, limit=100_000),
     "robust.scale": Range(0, above=True),
     "robust.coverage_weight": Range(0),
+    "robust.polish_scale": Range(0),
     "frame.shift_sigma": Range(0, above=True),
     "frame.rotation_sigma_deg": Range(0, above=True),
     "frame.scale_sigma": Range(0, above=True),
@@ -73,6 +75,7 @@ class Extraction:
     min_length_px: float
     max_points: int
     min_inlier_fraction: float
+    bias_sigma_px: float
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,10 +111,11 @@ class Solver:
 
 @dataclasses.dataclass(frozen=True)
 class Robust:
-    """The Cauchy scale (fraction of R) and the coverage rows' weight."""
+    """The Cauchy scale (fraction of R), the coverage rows' weight, the polish's scale."""
 
     scale: float
     coverage_weight: float
+    polish_scale: float
 
 
 @dataclasses.dataclass(frozen=True)
