@@ -227,6 +227,9 @@ class SourceFit:
             sigma.log_shadow is its sigma; else the photo does not tell it).
         correlation: the factor (``correlation_factor`` of the residuals within the
             Cauchy scale) by which the variances of independent rows were inflated.
+        bias_covariance: the part of ``covariance`` that the ridges' systematic offset
+            (``options.ridge_bias``) contributes (zeros without it); the rest is the
+            noise's, which a spread over noise realisations measures.
     """
 
     params: SourceParams
@@ -245,6 +248,7 @@ class SourceFit:
     first_cost: float = float("nan")
     shadow_bounded: bool = False
     correlation: float = 1.0
+    bias_covariance: np.ndarray | None = None
 
 
 def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int = 1,
@@ -325,7 +329,8 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
         steps=steps, noise=noise, covariance=np.asarray(out["covariance"]),
         distances=np.asarray(out["distances"])[: len(points)], problem=problem,
         profile=profile, first_cost=float(cost[best]),
-        shadow_bounded=bounded, correlation=tau)
+        shadow_bounded=bounded, correlation=tau,
+        bias_covariance=out.get("bias_covariance", np.zeros_like(out["covariance"])))
 
 
 @eqx.filter_jit
@@ -370,7 +375,8 @@ def _with_ridge_bias(out, problem, bias):
     add = unravel(jnp.asarray(np.diag(extra)))
     sigma = jax.tree_util.tree_map(lambda s, e: np.sqrt(np.asarray(s) ** 2 + np.asarray(e)),
                                    out["sigma"], add)
-    return dict(out, sigma=sigma, covariance=np.asarray(out["covariance"]) + extra)
+    return dict(out, sigma=sigma, covariance=np.asarray(out["covariance"]) + extra,
+                bias_covariance=extra)
 
 
 def _differs(a, b):

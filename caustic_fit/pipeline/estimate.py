@@ -307,8 +307,28 @@ def source_doc(result, wall, pmap):
                      "x": None if parallel else float(math.sqrt(max(cxy[0, 0], 0.0))),
                      "y": None if parallel else float(math.sqrt(max(cxy[1, 1], 0.0)))},
            "covariance": _covariance_doc(cov, None if parallel else cxy)}
+    doc["sigma_noise"] = _noise_sigma(result, wall, doc["sigma"], parallel)
     px = None if parallel else data_frame_px(p, result.problem, pmap, xy[None])[0].tolist()
     return doc, px
+
+
+def _noise_sigma(result, wall, sigma, parallel):
+    """The sigmas of the "source" table less the ridges' systematic offset's share
+    (``SourceFit.bias_covariance``): the noise's part, which a spread over noise
+    realisations measures (``benchmarks/bench_fit_sigma.py``)."""
+    bias = result.bias_covariance
+    if bias is None or not np.any(bias):
+        return dict(sigma)
+    d = np.diag(bias)
+    out = {"from_deg": math.degrees(math.sqrt(max(math.radians(sigma["from_deg"]) ** 2 - d[0],
+                                                  0.0))),
+           "inverse_distance": math.sqrt(max(sigma["inverse_distance"] ** 2 - d[1], 0.0)),
+           "x": None, "y": None}
+    if not parallel:
+        _, cxy = source_position(result.params, wall, np.asarray(result.covariance) - bias)
+        out.update(x=float(math.sqrt(max(cxy[0, 0], 0.0))),
+                   y=float(math.sqrt(max(cxy[1, 1], 0.0))))
+    return out
 
 
 def _covariance_doc(cov, cxy):
