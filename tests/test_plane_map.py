@@ -142,3 +142,38 @@ def test_photo_ridges_predicts_a_floor_the_candidates_miss():
     found, pmap, _ = photo_ridges(lum, scene.wall, camera=cam)
     assert np.hypot(*np.subtract(found.center, t.center)) < 1.0
     assert errors(pmap, doc["camera"]["plane_homography"], 40.0)[0] < 1.0
+
+
+def thin_rim_scene():
+    """Scene 5 of population 2026 (``pipeline.population.draw_scene``), at fewer rays: a
+    circle 18.5 mm deep seen at 19 deg, its rim a 0.7 mm ring with no band."""
+    from caustic_fit.pipeline.population import draw_scene
+
+    tables, _ = draw_scene(2026, 5)
+    return render.parse_scene({**tables, "render": {"rays": 4_000_000, "seed": 5}})
+
+
+def test_a_thin_rim_seen_all_round_is_not_taken_for_the_floor():
+    """The outline finder takes the thin rim's ring for the floor (its centre within 3 px
+    of the sidecar's rim, the scene's camera projected; mapped as the floor, it once gave
+    a lamp 35 px off at 9 sigmas). The rim is seen all round, the floor's near half hides
+    behind the wall: ``seen_all_round`` says so of the ring found and of the sidecar's
+    floor, and, no floor's edge showing below the ring, ``photo_ridges`` refuses with
+    that reason rather than map the rim."""
+    from caustic_fit.errors import OutlineNotFound
+    from caustic_fit.photo.calibration import Camera
+    from caustic_fit.pipeline.measure import photo_ridges
+
+    scene = thin_rim_scene()
+    res = render.render(scene)
+    lum, doc = to_luminance(res.image, gamma=scene.sensor["gamma"]), truth.sidecar(scene, res)
+    K = np.array(doc["camera"]["K"])
+    rim, floor = (ellipse(doc["outline"][k]["ellipse"]) for k in ("rim", "plane"))
+    found, _ = outline.find_outlines(lum)
+    assert np.hypot(*np.subtract(found.center, rim.center)) < 3.0
+    assert np.hypot(*np.subtract(found.center, floor.center)) > 20.0
+    assert outline.seen_all_round(lum, found, K, 40.0)
+    assert not outline.seen_all_round(lum, floor, K, 40.0)
+    cam = Camera(K, np.zeros(5), lum.shape[::-1])
+    with pytest.raises(OutlineNotFound, match="seen all round, as the rim is"):
+        photo_ridges(lum, scene.wall, camera=cam)

@@ -64,7 +64,7 @@ from caustic_fit.photo.plane import circle_image, circle_poses
 
 __all__ = ["NO_OUTLINE", "SECTORS", "WORK_PX", "bright_arc", "choose_plane", "find_outline",
            "find_outlines", "floor_below_rim", "inner_band_edge", "ransac_candidates", "refine",
-           "seam_below_rim"]
+           "seam_below_rim", "seen_all_round"]
 
 WORK_PX = 800  # the longest side of the copy the RANSAC search runs on
 SECTORS = 72
@@ -625,7 +625,7 @@ def find_outlines(lum, cavity_aspect=1.0, rng=None, rounds=8):
     return plane, (None if rim == pick else rim)
 
 
-def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3):
+def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3, band=True):
     """The floor's outline in an oblique view with a calibrated camera: the rim band's
     inner edge (the top of the wall's inner surface, a circle of the wall's radius) moved
     down a straight wall, at the depth whose image the edges support best.
@@ -642,6 +642,8 @@ def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3):
         depths: depths to try (length units; default 0.1 R to 3 R).
         tol: inlier distance of the edge points, px.
         min_coverage: the least edge coverage (``_batch_score``) to accept.
+        band: whether the rim has a band whose inner edge is the wall's top; False: the
+            rim is a thin ring, ``rim`` itself the top circle (to the ring's width).
 
     Returns:
         (floor, top): ``ImageEllipse``s, the floor's outline refined to subpixel accuracy
@@ -649,11 +651,14 @@ def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3):
         found or no depth has the coverage (no error).
     """
     R = float(wall.mean_radius())
-    top = inner_band_edge(lum, rim)
+    top = inner_band_edge(lum, rim) if band else rim
     if top is None:
         return None, None
-    top = refine(lum, top)
-    depths = np.linspace(0.1 * R, 3 * R, 146) if depths is None else np.asarray(depths, float)
+    top = refine(lum, top) if band else top
+    if depths is None:
+        # A thin ring's own inner edge lies within its width of it: the floor is deeper.
+        depths = np.linspace(0.1 * R if band else 0.2 * R, 3 * R, 146)
+    depths = np.asarray(depths, float)
     pts, grad, _ = _edges(lum)
     best = (0.0, None)
     for up, centre in circle_poses(top, np.asarray(K, float), R):
@@ -670,3 +675,45 @@ def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3):
     return refine(lum, best[1]), top
 
 
+def seen_all_round(lum, ellipse, K, radius, tol=1.5, min_support=0.5, n=360):
+    """Whether the edges show ``ellipse`` along the part that, were it the floor's outline
+    in an oblique view, the near wall would hide: then it is not the floor but the rim
+    (or another circle seen whole).
+
+    Seen from above at a tilt, a floor point at the foot of the wall is hidden where the
+    camera lies beyond the wall from it (its sight line leaves the cavity through the
+    wall right away): the near half of the floor's edge, whatever the wall's height. The
+    rim is seen all round. For each of the circle's two poses (``circle_poses``) the
+    near half is found; the ellipse is seen all round when, for both, at least
+    ``min_support`` of that half has an edge pixel within ``tol`` px.
+
+    Arguments:
+        lum: (H, W) float32 luminance (undistorted). ellipse: ``ImageEllipse``, px.
+        K: (3, 3) intrinsics. radius: the circle's radius (length units).
+
+    Returns:
+        bool.
+    """
+    K = np.asarray(K, float)
+    pts, _, _ = _edges(lum)
+    H, W = lum.shape
+    edge = np.full((H, W), 255, np.uint8)
+    ij = np.round(pts).astype(int)
+    ok = (ij[:, 0] >= 0) & (ij[:, 0] < W) & (ij[:, 1] >= 0) & (ij[:, 1] < H)
+    edge[ij[ok, 1], ij[ok, 0]] = 0
+    far = cv2.distanceTransform(edge, cv2.DIST_L2, 3)
+    uv = ellipse.points(n)[0]
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
+    u = np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)
+    v = np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1)
+    supported = inside & (far[v, u] <= tol)
+    rays = np.linalg.solve(K, np.column_stack([uv, np.ones(len(uv))]).T).T
+    support = []
+    for up, centre in circle_poses(ellipse, K, radius):
+        up = up if np.dot(-centre, up) > 0 else -up  # towards the camera
+        P = rays * (np.dot(centre, up) / (rays @ up))[:, None]
+        out = P - centre  # from the axis to the edge point, in the plane
+        to_camera = -P - np.outer(-P @ up, up)  # its horizontal part
+        near = np.sum(to_camera * out, axis=1) > 0
+        support.append(supported[near].mean() if near.any() else 0.0)
+    return bool(support) and min(support) >= min_support

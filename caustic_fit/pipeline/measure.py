@@ -7,11 +7,11 @@ import math
 import numpy as np
 from jaxtyping import Float
 
-from caustic_fit.errors import RunError
+from caustic_fit.errors import OutlineNotFound, RunError
 from caustic_fit.optics.wall import AbstractWall
 from caustic_fit.photo.calibration import Camera
 from caustic_fit.photo.ellipse import ImageEllipse, check_inside
-from caustic_fit.photo.outline import find_outlines, floor_below_rim
+from caustic_fit.photo.outline import NO_OUTLINE, find_outlines, floor_below_rim, seen_all_round
 from caustic_fit.photo.plane import PlaneMap, footprint_ellipse, plane_homography, plane_map
 from caustic_fit.photo.ridges import RidgeOptions, Ridges, extract_ridges, wall_band_px
 from caustic_fit.pipeline.settings import Settings
@@ -88,6 +88,17 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
             # The floor predicted from the rim's pose: the candidates often miss it.
             floor, _ = floor_below_rim(lum, rim, wall, camera.K)
             outline = floor or outline
+        elif round_wall:
+            # No rim apart from the outline: a thin wall's rim is a ring with no band,
+            # and the outline found may be that ring, the floor's edge below it (half
+            # hidden by the near wall). Taken only where the edges show it.
+            floor, _ = floor_below_rim(lum, outline, wall, camera.K, band=False)
+            if floor is not None:
+                outline, rim = floor, outline
+            elif seen_all_round(lum, outline, camera.K, float(wall.mean_radius())):
+                raise OutlineNotFound(NO_OUTLINE.format(
+                    "the ellipse found is seen all round, as the rim is, and no floor's "
+                    "edge shows below it"))
         pmap = plane_homography(outline, wall, camera.K, rim)
     else:
         pmap = plane_map(outline, wall)
