@@ -71,7 +71,6 @@ def test_the_noise_alone_would_have_been_confidently_wrong(offset_fit):
     # The same fit's sigma of inverse_distance without the offset's share: what the fit
     # reported before ridge_bias. The case is only a test if that sigma is dishonest.
     res = offset_fit
-    extra = OFFSET**2 * np.asarray(fit.ridge_bias_covariance(res.params, res.problem))
     err, sigma = _errors(res)["inverse_distance"]
-    noise_only = math.sqrt(sigma**2 - extra[1, 1])
+    noise_only = math.sqrt(sigma**2 - res.bias_covariance[1, 1])
     assert abs(err) > 4 * noise_only, (err, noise_only)

@@ -18,7 +18,6 @@ from caustic_fit.fit.source import (
                                           SourceFitOptions,
                                           correlation_factor,
                                           fit_source,
-                                          ridge_bias_covariance,
                                           shadow_grid,
                                           start_grid,
 )
@@ -26,4 +25,4 @@ from caustic_fit.fit.source import (
 __all__ = ["CavityFit", "CavityFitOptions", "FitProblem", "ReflectivityEstimate",
            "ReflectivityOptions", "SourceFit", "SourceFitOptions", "SourceParams",
            "correlation_factor", "estimate_reflectivity", "fit_cavity", "fit_source",
-           "make_problem", "ridge_bias_covariance", "shadow_grid", "start_grid"]
+           "make_problem", "shadow_grid", "start_grid"]

@@ -29,18 +29,19 @@ def lm_solve(y0, problem, fn, rtol, atol, max_steps):
 
 
 @eqx.filter_jit
-def covariance_sigma(params, problem, rows, points):
+def covariance_sigma(params, problem, rows, points, jacobian=False):
     """Standard deviations (a pytree like ``params``; 0 where held) from the covariance
     s^2 (J^T J)^-1 of the data rows, s^2 the robust residual variance over ``points``
     data points less the free parameters; and the covariance itself, in the order of
-    ``jax.flatten_util.ravel_pytree(params)``."""
+    ``jax.flatten_util.ravel_pytree(params)`` (and, with ``jacobian``, J itself)."""
     flat, unravel = jax.flatten_util.ravel_pytree(params)
     jac = jax.jacfwd(lambda v: rows(unravel(v), problem))(flat)
     r = rows(params, problem)
     free = jnp.sum(jnp.any(jac != 0, axis=0))
     s2 = jnp.sum(r**2) / jnp.maximum(points - free, 1.0)
     cov = s2 * jnp.linalg.pinv(jac.T @ jac)
-    return unravel(jnp.sqrt(jnp.clip(jnp.diag(cov), 0.0))), cov
+    sigma = unravel(jnp.sqrt(jnp.clip(jnp.diag(cov), 0.0)))
+    return (sigma, cov, jac) if jacobian else (sigma, cov)
 
 
 def verdict(result, final, start_cost, tree):

@@ -10,11 +10,11 @@ reused for every start and for the second pass that reweights the priors. Uncert
 s^2 (J^T J)^-1 from the Jacobian of the point and prior rows at the optimum, s^2 the
 robust residual variance, inflated by the residuals' correlation along the ridges
 (``correlation_factor``), plus what a systematic offset of each bounce order's ridge
-points along its caustic's normal would move (``ridge_bias_covariance``).
+points along its caustic's normal would move (``SourceFitOptions.ridge_bias``).
 """
 
 __all__ = ["SourceFit", "SourceFitOptions", "correlation_factor", "fit_source", "normalized",
-           "ridge_bias_covariance", "shadow_grid", "start_grid"]
+           "shadow_grid", "start_grid"]
 
 import dataclasses
 
@@ -38,6 +38,7 @@ from caustic_fit.fit.residuals import (
     shadow_costs,
 )
 from caustic_fit.fit.solver import covariance_sigma, lm_solve, take, verdict
+from caustic_fit.optics.numerics import safe_div, safe_sqrt
 from caustic_fit.optics.wall import AbstractWall
 from caustic_fit.persistent import persistent
 
@@ -55,11 +56,29 @@ def _source_core(y0, origin, problem, rtol, atol, max_steps):
     go out as lists."""
     leaves = jax.tree_util.tree_leaves
     value, result, cost, steps = lm_solve(y0, problem, residuals, rtol, atol, max_steps)
-    sigma, cov = covariance_sigma(value, problem, data_rows, jnp.sum(problem.weight))
+    sigma, cov, jac = covariance_sigma(value, problem, data_rows, jnp.sum(problem.weight),
+                                       jacobian=True)
+    d = distances(value, problem)[0]
     return {"value": leaves(value), "result": leaves(result), "steps": steps, "cost": cost,
             "origin_cost": jnp.sum(residuals(origin, problem) ** 2),
             "noise": noise_scale(value, problem), "sigma": leaves(sigma), "covariance": cov,
-            "distances": distances(value, problem)[0]}
+            "distances": d, "bias_response": _bias_response(value, problem, jac, d)}
+
+
+def _bias_response(params, problem, jac, d):
+    """(N, F) for each bounce order k, the parameters' least-squares response
+    -(J^T J)^+ J^T dr_k to moving the ridge points nearest order k a unit along their
+    model normals (``ridge_bias``): a point's signed distance then changes by 1, its row
+    by the Cauchy transform's slope there (the point rows come first among the data
+    rows ``jac`` is of; the others do not move)."""
+    c = problem.robust_scale
+    u = (d / c) ** 2
+    slope = jnp.where(u > 1e-24, safe_div(safe_sqrt(u), (1 + u) * safe_sqrt(jnp.log1p(u))),
+                      1.0) * problem.weight
+    order = nearest_orders(params, problem)
+    moved = (order[None] == jnp.arange(1, problem.bounces + 1)[:, None]) * slope[None]
+    solve = jnp.linalg.pinv(jac.T @ jac) @ jac[: d.shape[0]].T
+    return -(solve @ moved.T).T
 
 
 def _source_solve(y0, origin, problem, rtol, atol, max_steps):
@@ -177,8 +196,8 @@ class SourceFitOptions:
         ridge_bias: sigma (length units) of a systematic offset of each bounce order's
             ridge points along the caustic's normal, the same along the whole order and
             independent between orders (what the extraction's bias correction leaves);
-            its effect on the parameters (``ridge_bias_covariance``) is added to their
-            covariance. 0: noise only.
+            its effect on the parameters is added to their covariance
+            (``SourceFit.bias_covariance``). 0: noise only.
     """
 
     samples: int = 720
@@ -311,7 +330,7 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     out = dict(out, sigma=jax.tree_util.tree_map(lambda v: v * np.sqrt(tau), out["sigma"]),
                covariance=np.asarray(out["covariance"]) * tau)
     if o.ridge_bias > 0:
-        out = _with_ridge_bias(out, problem, o.ridge_bias)
+        out = _with_ridge_bias(out, o.ridge_bias)
     params, sigma, final = out["value"], out["sigma"], float(out["cost"])
     failed = first["result"] if first["result"] != optx.RESULTS.successful else out["result"]
     converged, message = verdict(failed, final, float(out["origin_cost"]), (params, sigma))
@@ -333,44 +352,17 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
         bias_covariance=out.get("bias_covariance", np.zeros_like(out["covariance"])))
 
 
-@eqx.filter_jit
-def ridge_bias_covariance(params: SourceParams, problem: FitProblem) -> jax.Array:
-    """(F, F) the covariance of the parameters (in the order of ``ravel_pytree(params)``)
-    that a unit-sigma offset of each bounce order's ridge points along the model caustic's
-    normal would cause, the orders' offsets independent: sum over k of g_k g_k^T, g_k the
-    least-squares response -(J^T J)^+ J^T dr_k of the data rows' Jacobian J to dr_k, the
-    rows' change when the points nearest order k move a unit along their normals.
+def _with_ridge_bias(out, bias):
+    """``out`` (a solve's dict) with the covariance that independent offsets of sigma
+    ``bias`` of each bounce order's ridges cause (bias^2 sum_k g_k g_k^T, g_k its
+    "bias_response") added to its covariance and, in quadrature, to its sigmas.
 
     The ridge extraction corrects a fold's one-sided profile, but what it leaves is not
     noise: it is common to a whole order (the same PSF, the same profile), and averaging
     over a thousand points does not shrink it.
     """
-    flat, unravel = jax.flatten_util.ravel_pytree(params)
-
-    def rows(v, points):
-        return data_rows(unravel(v), eqx.tree_at(lambda p: p.points, problem, points))
-
-    jac = jax.jacfwd(rows)(flat, problem.points)
-    # A point's signed distance changes by its normal's component of its motion: the
-    # gradient of the distances' sum in the points is each point's unit normal.
-    normal = jax.grad(lambda x: jnp.sum(
-        distances(params, eqx.tree_at(lambda p: p.points, problem, x))[0]))(problem.points)
-    order = nearest_orders(params, problem)
-    solve = jnp.linalg.pinv(jac.T @ jac) @ jac.T
-
-    def response(k):
-        move = normal * (order == k)[:, None]
-        _, change = jax.jvp(lambda x: rows(flat, x), (problem.points,), (move,))
-        return -solve @ change
-
-    g = jax.vmap(response)(jnp.arange(1, problem.bounces + 1))
-    return g.T @ g
-
-
-def _with_ridge_bias(out, problem, bias):
-    """``out`` (a solve's dict) with ``ridge_bias_covariance`` at sigma ``bias`` added to
-    its covariance and, in quadrature, to its sigmas."""
-    extra = bias**2 * np.asarray(ridge_bias_covariance(out["value"], problem))
+    g = np.asarray(out["bias_response"])
+    extra = bias**2 * g.T @ g
     _, unravel = jax.flatten_util.ravel_pytree(out["value"])
     add = unravel(jnp.asarray(np.diag(extra)))
     sigma = jax.tree_util.tree_map(lambda s, e: np.sqrt(np.asarray(s) ** 2 + np.asarray(e)),
