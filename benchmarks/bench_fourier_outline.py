@@ -1,9 +1,12 @@
-"""Benchmark: the outline found on the population's Fourier walls against the wall's image.
+"""Benchmark: the map of the population's Fourier walls, by the outline's ellipse and by
+the wall's own curve laid onto the edges (``photo.register.register_wall``).
 
 For the Fourier-wall scenes among the first N of a population (``pipeline.population``,
 rendered at 4e6 rays: the outline needs no more), prints the ellipse ``find_outlines``
-fits, the wall's true mean radius in px (its footprint is round to 0.1%: its
-deformations are of orders 3 and 4), and the rotation ``plane_map`` gives. An ellipse
+fits against the wall's true mean radius in px (its footprint is round to 0.1%: its
+deformations are of orders 3 and 4), then the largest error in px over the floor (the
+wall's curve and the curve at half size) of the map ``plane_map`` makes of that ellipse
+and of the registration's, with the registration's turn error and support. An ellipse
 cannot follow a wall of lobes; one axis off by a few percent is a stretch of the plane
 map.
 Usage: python benchmarks/bench_fourier_outline.py [--scenes 30] [--seed 2026]
@@ -19,10 +22,19 @@ from caustic_fit.errors import RunError
 from caustic_fit.photo.image import to_luminance
 from caustic_fit.photo.outline import find_outlines
 from caustic_fit.photo.plane import footprint_ellipse, plane_map
+from caustic_fit.photo.register import register_wall
 from caustic_fit.pipeline.population import draw_scene
 from caustic_fit.render import parse_scene, render
 
 caustic_fit.configure()  # float64, one CPU device per core, the compile cache
+
+
+def map_error(pmap, scene):
+    """Largest px error of a map over the wall's curve and the curve at half size."""
+    th = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    xy = np.asarray(scene.wall.point(th), float)
+    xy = np.concatenate([xy, 0.5 * xy])
+    return np.abs(pmap.to_image(xy) - np.asarray(scene.camera.project(xy))).max()
 
 
 def main():
@@ -30,7 +42,8 @@ def main():
     ap.add_argument("--scenes", type=int, default=30)
     ap.add_argument("--seed", type=int, default=2026)
     args = ap.parse_args()
-    print(f"{'scene':<18} {'found semi-axes px':>20} {'true radius px':>14} {'off %':>12}")
+    print(f"{'scene':<18} {'found semi-axes px':>20} {'true radius px':>14} {'off %':>12} "
+          f"{'ellipse map px':>14} {'registered px':>13} {'turn deg':>8} {'support':>7}")
     for i in range(args.scenes):
         tables, _ = draw_scene(args.seed, i)
         if tables["cavity"]["kind"] != "fourier" or tables["camera"]["kind"] != "orthographic":
@@ -45,11 +58,17 @@ def main():
             continue
         true = float(scene.wall.mean_radius()) * tables["camera"]["px_per_mm"]
         off = [100 * (a / true - 1) for a in found.axes]
-        L = plane_map(found, scene.wall).H[:2, :2] @ np.diag([1.0, -1.0])
-        turn = math.degrees(math.atan2(L[1, 0] - L[0, 1], L[0, 0] + L[1, 1]))
-        print(f"random-{args.seed}-{i:04d}  {found.axes[0]:>9.1f} x {found.axes[1]:<8.1f} "
-              f"{true:>14.1f} {off[0]:>+5.1f} {off[1]:>+5.1f}   map turned {turn:+.2f} deg",
-              flush=True)
+        reg = register_wall(lum, scene.wall, found)
+        row = (f"random-{args.seed}-{i:04d}  {found.axes[0]:>9.1f} x {found.axes[1]:<8.1f} "
+               f"{true:>14.1f} {off[0]:>+5.1f} {off[1]:>+5.1f} "
+               f"{map_error(plane_map(found, scene.wall), scene):>14.2f} ")
+        if reg is None:
+            print(row + f"{'none':>13}", flush=True)
+            continue
+        H = reg.plane_map.H
+        turn = math.degrees(math.atan2(-H[1, 0], H[0, 0]) - float(scene.camera.rotation))
+        print(row + f"{map_error(reg.plane_map, scene):>13.2f} {(turn + 180) % 360 - 180:>+8.3f} "
+              f"{reg.support:>7.2f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -63,7 +63,8 @@ from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.plane import circle_image, circle_poses
 
 __all__ = ["NO_OUTLINE", "SECTORS", "WORK_PX", "bright_arc", "choose_plane", "find_outline",
-           "find_outlines", "floor_below_rim", "inner_band_edge", "ransac_candidates", "refine",
+           "find_outlines", "floor_below_rim", "inner_band_edge", "normal_edges",
+           "ransac_candidates", "refine",
            "seam_below_rim", "seen_all_round"]
 
 WORK_PX = 800  # the longest side of the copy the RANSAC search runs on
@@ -502,6 +503,59 @@ def seam_below_rim(lum, rim, smallest=0.5, largest=0.99, max_shift=0.3, n=180):
     return rim.scaled(scales[i], shifts[j])
 
 
+def normal_edges(lum, p, nrm, half, seam=False, polarity=0):
+    """The edge along each normal of a curve: the strongest gradient (or darkest seam)
+    within ``half`` px, to a quarter px and a parabola.
+
+    Arguments:
+        lum: (H, W) float32 linear luminance. p: (n, 2) curve points, px. nrm: (n, 2) unit
+            normals there. half: half-length of the search (px).
+        seam: find the deepest relative dip below both sides 2 px away instead.
+        polarity: +1 (-1): only edges that brighten (darken) along the normals; 0: both.
+
+    Returns:
+        (n, 2) edge points, px, and (n,) bool: whether each normal holds a clear one (not
+        at the search's end, and at least a quarter of the median strength). Nothing
+        is raised.
+    """
+    n = len(p)
+    # linear light: the blurred step's steepest point is the edge itself (a compressed
+    # image would move it toward the dark side)
+    step = 0.25
+    t = np.arange(-half, half + step / 2, step)
+    q = p[:, None, :] + t[None, :, None] * nrm[:, None, :]
+    # A 1 px blur: on a dim floor edge (interior-04's far side, 0.02 of full scale) the
+    # steepest point of a 0.7 px blur wandered with the noise (centre 0.30 px off against
+    # 0.09 px; bench_outline); a blurred step's steepest point stays where it was.
+    prof = _blurred_profiles(np.asarray(lum, np.float32), q, 1.0)
+    if seam:
+        w = int(round(2.0 / step))
+        pad = np.pad(prof, ((0, 0), (w, w)), mode="edge")
+        # below both sides (beside a step the mean of the two would make a dip), relative
+        # to them: a seam is as deep on the dim side of the floor as on the bright one
+        side = np.maximum(np.minimum(pad[:, :-2 * w], pad[:, 2 * w:]),
+                          max(1e-3 * float(np.abs(prof).max()), 1e-12))
+        d = (side - prof) / side
+    else:
+        d = np.gradient(prof, step, axis=1)
+        d = np.maximum(polarity * d, 0.0) if polarity else np.abs(d)
+    k = np.clip(np.argmax(d, axis=1), 1, len(t) - 2)
+    rows = np.arange(n)
+    a_, b_, c_ = d[rows, k - 1], d[rows, k], d[rows, k + 1]
+    den = a_ - 2 * b_ + c_
+    frac = np.where(den < 0, 0.5 * (a_ - c_) / np.where(den < 0, den, -1), 0.0)
+    off = t[k] + np.clip(frac, -1, 1) * step
+    if seam:
+        # where the seam is hidden (behind the near wall) the deepest dip is noise, a few
+        # percent against 10-40% on the seam: keep the dips of the deepest quarter's scale
+        strong = (b_ > 0) & (b_ > 0.5 * np.percentile(b_, 75))
+    else:
+        strong = b_ > 0.25 * np.median(b_[b_ > 0]) if np.any(b_ > 0) else np.zeros(n, bool)
+    pts = p + off[:, None] * nrm
+    keep = strong & (k > 1) & (k < len(t) - 2)
+    return pts, keep
+
+
 def refine(lum, ell, half_px=None, n=720, seam=False):
     """Subpixel outline: strongest gradient (or darkest seam) along ``n`` normals, then a
     robust ellipse fit.
@@ -519,41 +573,8 @@ def refine(lum, ell, half_px=None, n=720, seam=False):
         too few normals give an edge, rather than an error.
     """
     half = half_px or max(3.0, 0.012 * ell.axes[0])
-    # linear light: the blurred step's steepest point is the edge itself (a compressed
-    # image would move it toward the dark side)
-    p, nrm = ell.points(n)
-    step = 0.25
-    t = np.arange(-half, half + step / 2, step)
-    q = p[:, None, :] + t[None, :, None] * nrm[:, None, :]
-    # A 1 px blur: on a dim floor edge (interior-04's far side, 0.02 of full scale) the
-    # steepest point of a 0.7 px blur wandered with the noise (centre 0.30 px off against
-    # 0.09 px; bench_outline); a blurred step's steepest point stays where it was.
-    prof = _blurred_profiles(np.asarray(lum, np.float32), q, 1.0)
-    if seam:
-        w = int(round(2.0 / step))
-        pad = np.pad(prof, ((0, 0), (w, w)), mode="edge")
-        # below both sides (beside a step the mean of the two would make a dip), relative
-        # to them: a seam is as deep on the dim side of the floor as on the bright one
-        side = np.maximum(np.minimum(pad[:, :-2 * w], pad[:, 2 * w:]),
-                          max(1e-3 * float(np.abs(prof).max()), 1e-12))
-        d = (side - prof) / side
-    else:
-        d = np.abs(np.gradient(prof, step, axis=1))
-    k = np.clip(np.argmax(d, axis=1), 1, len(t) - 2)
-    rows = np.arange(n)
-    a_, b_, c_ = d[rows, k - 1], d[rows, k], d[rows, k + 1]
-    den = a_ - 2 * b_ + c_
-    frac = np.where(den < 0, 0.5 * (a_ - c_) / np.where(den < 0, den, -1), 0.0)
-    off = t[k] + np.clip(frac, -1, 1) * step
-    if seam:
-        # where the seam is hidden (behind the near wall) the deepest dip is noise, a few
-        # percent against 10-40% on the seam: keep the dips of the deepest quarter's scale
-        strong = (b_ > 0) & (b_ > 0.5 * np.percentile(b_, 75))
-    else:
-        strong = b_ > 0.25 * np.median(b_[b_ > 0]) if np.any(b_ > 0) else np.zeros(n, bool)
-    pts = p + off[:, None] * nrm
-    keep = strong & (k > 1) & (k < len(t) - 2)
-    cur = ell
+    pts, keep = normal_edges(lum, *ell.points(n), half, seam=seam)
+    found, cur = keep, ell
     for _ in range(3):
         if keep.sum() < 20:
             return cur
@@ -561,7 +582,7 @@ def refine(lum, ell, half_px=None, n=720, seam=False):
         x, y = cur.local(pts)
         res = (np.hypot(x / cur.axes[0], y / cur.axes[1]) - 1) * cur.axes[1]
         mad = 1.4826 * np.median(np.abs(res[keep])) + 1e-3
-        keep = strong & (np.abs(res) < max(3 * mad, 0.3)) & (k > 1) & (k < len(t) - 2)
+        keep = found & (np.abs(res) < max(3 * mad, 0.3))
     return cur
 
 

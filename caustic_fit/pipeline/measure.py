@@ -4,15 +4,17 @@ the cavity frame."""
 import dataclasses
 import math
 
+import cv2
 import numpy as np
 from jaxtyping import Float
 
 from caustic_fit.errors import OutlineNotFound, RunError
-from caustic_fit.optics.wall import AbstractWall
+from caustic_fit.optics.wall import AbstractWall, Circle, Ellipse
 from caustic_fit.photo.calibration import Camera
 from caustic_fit.photo.ellipse import ImageEllipse, check_inside
 from caustic_fit.photo.outline import NO_OUTLINE, find_outlines, floor_below_rim, seen_all_round
 from caustic_fit.photo.plane import PlaneMap, footprint_ellipse, plane_homography, plane_map
+from caustic_fit.photo.register import register_wall
 from caustic_fit.photo.ridges import RidgeOptions, Ridges, extract_ridges, wall_band_px
 from caustic_fit.pipeline.settings import Settings
 
@@ -68,8 +70,13 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
         RunError: no outline found. InputError: an outline given whose centre lies off
             the image, the cavity does not fit the outline, or an oblique view with a
             camera of a wall that is not a circle.
+
+    A top-down view of a wall that is no ellipse (a Fourier wall) is mapped by laying the
+    wall's curve onto the photo's edges (``photo.register.register_wall``): the outline
+    returned is then the ellipse of that curve, and the ridges are looked for inside the
+    curve itself.
     """
-    rim = None
+    rim = reg = None
     if outline is not None:
         check_inside(outline, lum.shape)
     else:
@@ -81,7 +88,7 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
     # flattened by more than 2% (a top-down view is round to the outline's 0.2%).
     shift = 0.0 if rim is None else math.hypot(rim.center[0] - outline.center[0],
                                                rim.center[1] - outline.center[1])
-    round_wall = type(wall).__name__ == "Circle"
+    round_wall = isinstance(wall, Circle)
     oblique = shift > max(1.0, 0.005 * a) or (round_wall and b < 0.98 * a)
     if camera is not None and oblique:
         if rim is not None and round_wall:
@@ -100,9 +107,18 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
                     "the ellipse found is seen all round, as the rim is, and no floor's "
                     "edge shows below it"))
         pmap = plane_homography(outline, wall, camera.K, rim)
+    elif not isinstance(wall, (Circle, Ellipse)):
+        # An ellipse cannot follow a lobed wall, nor see how it is turned: the wall's own
+        # curve laid onto the edges gives the map, and the outline is refitted to it.
+        reg = register_wall(lum, wall, outline)
+        if reg is None:
+            raise OutlineNotFound(NO_OUTLINE.format(
+                "the wall's curve has an edge along less than half of its length"))
+        pmap = reg.plane_map
+        outline = ImageEllipse.from_cv(cv2.fitEllipse(reg.curve.astype(np.float32)))
     else:
         pmap = plane_map(outline, wall)
-    mask = outline.mask(lum.shape, wall_band_px(outline))
+    mask = (reg or outline).mask(lum.shape, wall_band_px(outline))
     if not mask.any():
         raise RunError("the outline leaves no floor inside its wall band")
     return outline, pmap, extract_ridges(lum, mask, options, correct_bias=correct_bias)

@@ -195,7 +195,8 @@ def run_population(n: int, seed: int, settings, done=None) -> list[dict]:
 
     Returns:
         one row per scene: {"name", "categories", "status", "error", "error_sigma",
-        "reason", "truth", "source"}; ``done(label)`` is called after each.
+        "reason", "truth", "source", "light_3d", "inlier_fraction"} (the share of the
+        ridge points on the fitted caustic); ``done(label)`` is called after each.
     """
     rows = []
     for i in range(n):
@@ -208,6 +209,8 @@ def run_population(n: int, seed: int, settings, done=None) -> list[dict]:
         rows.append({"name": name, "categories": cats, "status": status, "error": err,
                      "error_sigma": z, "reason": row.get("error") or row.get("message"),
                      "truth": row["truth"], "source": row.get("source"),
+                     "inlier_fraction": (row["inliers"] / row["points"]
+                                         if row.get("points") else None),
                      "light_3d": light_error(row)})
         if done is not None:
             done(name)

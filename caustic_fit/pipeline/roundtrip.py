@@ -91,6 +91,7 @@ def trip(scene, label, settings, seed=None, rays=None, photo=None, keep=False, *
     row.update(converged=doc["fit"]["converged"], message=doc["fit"]["message"],
                source=doc["source"], reflectivity=doc["reflectivity"],
                rms_px=doc["fit"]["rms_px"], px_per_mm=px_per_unit(pf.plane_map),
+               points=doc["fit"]["points"], inliers=doc["fit"]["inliers"],
                alternatives=doc["fit"]["alternatives"], ambiguous=doc["fit"]["ambiguous"],
                light_3d=doc["light_3d"])
     t, s = row["truth"], doc["source"]

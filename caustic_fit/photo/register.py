@@ -1,0 +1,222 @@
+"""The known wall curve laid onto a top-down photo's edges: the map of a wall that is no
+ellipse.
+
+An ellipse fitted to the outline of a lobed (Fourier) wall cannot follow the lobes: one
+of its axes comes out a few percent off, which ``plane.plane_map`` turns into a stretch
+of the plane, and it cannot see how the lobes are turned (benchmarks/
+bench_fourier_outline.py). ``register_wall`` finds instead the similarity (one scale, a
+turn, a shift: a top-down view with square pixels) that lays the wall's own curve onto
+the outline's edges:
+
+1. The turn and the scale: the wall's curve, centred on the found ellipse, every 2
+   degrees and at sizes 0.95-1.09 of the ellipse's mean size, scored by the median over
+   the curve of the gradient across it (the luminance blurred by 1% of the size, so that
+   the coarse grid cannot fall between edges). A median asks for an edge along at least
+   half the curve: a caustic's arc, however bright, is not as long. Of the sizes whose
+   score is at least half the best, the smallest local maximum wins: the floor's edge
+   is the innermost of the curves of the wall's shape (the rim's outer edge is the
+   same curve a rim's width larger).
+2. Refinement: along 720 normals of the mapped curve the edge (``outline.normal_edges``,
+   as ``outline.refine`` does for an ellipse), and Gauss-Newton on the four parameters of
+   the edge points' distances along the normals, the points beyond 3 robust sigmas left
+   out; twice, with the search's half-length 1.2% of the size, then 3 px.
+
+Failure: ``register_wall`` returns None when no placement of the curve has an edge along
+it above 3 times the gradient's noise (its robust sigma over the image), or when fewer
+than half the normals hold an edge (the caller refuses the photo).
+"""
+
+import dataclasses
+import math
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+
+from caustic_fit.photo.outline import normal_edges
+from caustic_fit.photo.plane import PlaneMap, footprint_ellipse
+
+__all__ = ["Registration", "register_wall"]
+
+_F = np.diag([1.0, -1.0])  # cavity (x, y up) -> pixels (u, v down)
+_TURNS = np.radians(np.arange(0.0, 360.0, 2.0))
+_SIZES = np.arange(0.9, 1.0801, 0.005)  # of the mean circle's: the rim band's edges
+# The coarse to fine search of the shift and size: the blur, the shifts (each way) and
+# the sizes, all relative to the size
+_LEVELS = ((0.03, np.arange(-0.09, 0.0901, 0.03), (0.95, 1.0, 1.05)),
+           (0.01, np.arange(-0.03, 0.0301, 0.01), (0.98, 1.0, 1.02)))
+_SAMPLES = 360  # curve samples of the coarse search
+_NORMALS = 720  # normals of the refinement
+_SIZES_APART = 3  # steps of _SIZES between two edges at least
+_WEAKEST = 0.25  # an edge's score against the best's, to count as the innermost
+_STARTS = 6  # the best turns of the grid refined
+_APART = math.radians(10.0)  # how far apart they are at least
+_CONTRAST = 3.0  # the best curve's edge over the gradient's noise, at least
+_CAP_PX = 1.5  # a start's cost: the mean squared distance of the edges, capped
+
+
+@dataclasses.dataclass(frozen=True)
+class Registration:
+    """The wall's curve laid onto a photo.
+
+    Attributes:
+        plane_map: the similarity ``PlaneMap`` (kind "affine") from the cavity frame to
+            pixels.
+        support: share of the normals that hold an edge within 3 robust sigmas.
+        rms_px: rms distance of those edges from the mapped curve, px.
+        curve: (n, 2) the mapped wall curve, px (closed, in order).
+    """
+
+    plane_map: PlaneMap
+    support: float
+    rms_px: float
+    curve: np.ndarray
+
+    def mask(self, shape, shrink_px=0.0):
+        """(H, W) bool: inside the mapped curve, farther than ``shrink_px`` from it."""
+        out = np.zeros(shape, np.uint8)
+        cv2.fillPoly(out, [np.round(self.curve * 16).astype(np.int32)], 1, cv2.LINE_8, shift=4)
+        if shrink_px > 0:
+            out = (cv2.distanceTransform(out, cv2.DIST_L2, 5) > shrink_px).astype(np.uint8)
+        return out.view(bool)
+
+
+def _similarity(scale, turn, shift):
+    L = scale * _F @ np.array([[math.cos(turn), -math.sin(turn)],
+                               [math.sin(turn), math.cos(turn)]])
+    H = np.eye(3)
+    H[:2, :2], H[:2, 2] = L, shift
+    return H
+
+
+def _across(lum, sigma):
+    """Gradient images (gx, gy) of ``lum`` blurred by ``sigma`` px."""
+    g = cv2.GaussianBlur(np.asarray(lum, np.float32), (0, 0), sigma)
+    return cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+
+
+def _scores(grad, x, n, scales, shifts):
+    """(C, T) median over the curve of the gradient across it (signed: + brighter
+    outside) for each (scale, shift) of C and each of the grid's T turns."""
+    c, s = np.cos(_TURNS), np.sin(_TURNS)
+    FR = _F @ np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (T, 2, 2)
+    xr = np.einsum("tij,nj->tni", FR, x)  # (T, N, 2) turned curve, unit scale
+    nr = np.einsum("tij,nj->tni", FR, n)
+    k = (np.asarray(scales)[:, None, None, None] * xr[None]
+         + np.asarray(shifts)[:, None, None, :]).astype(np.float32)  # (C, T, N, 2)
+    u, v = k[..., 0].reshape(-1, x.shape[0]), k[..., 1].reshape(-1, x.shape[0])
+    mu, mv = (cv2.remap(g, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+              .reshape(k.shape[:3]) for g in grad)
+    return np.median(mu * nr[None, ..., 0] + mv * nr[None, ..., 1], axis=2)
+
+
+def _innermost(score):
+    """Index of the smallest of a (C,) score's maxima (each the highest within
+    ``_SIZES_APART`` steps) that reaches ``_WEAKEST`` of its largest."""
+    pad = np.pad(score, _SIZES_APART, constant_values=-np.inf)
+    near = np.stack([pad[k:k + len(score)] for k in range(2 * _SIZES_APART + 1)])
+    return int(np.flatnonzero((score >= near.max(axis=0))
+                              & (score >= _WEAKEST * score.max()))[0])
+
+
+def _best_turns(row):
+    """The ``_STARTS`` highest maxima of a (T,) circular score over the turns, each the
+    highest within ``_APART`` radians."""
+    width = int(round(_APART / (_TURNS[1] - _TURNS[0])))
+    near = np.stack([np.roll(row, k) for k in range(-width, width + 1)])
+    peaks = np.flatnonzero(row >= near.max(axis=0))
+    return [float(_TURNS[t]) for t in sorted(peaks, key=lambda t: -row[t])[:_STARTS]]
+
+
+def _refine(lum, x, n, scale, turn, shift, halves, polarity):
+    """Gauss-Newton from one start (module docstring, step 2), the edges searched within
+    each of ``halves`` px in turn: (scale, turn, shift, keep, residuals px), or None when
+    fewer than half of the normals hold an edge."""
+    for half in halves:
+        H = _similarity(scale, turn, shift)
+        curve, nrm = x @ H[:2, :2].T + shift, n @ (H[:2, :2] / scale).T
+        q, found = normal_edges(lum, curve, nrm, half, polarity=polarity)
+        keep = found
+        for _ in range(6):
+            if keep.sum() < 0.5 * len(x):
+                return None
+            FRx = (H[:2, :2] @ x.T).T  # s F R x
+            FRJx = (H[:2, :2] @ np.array([[0.0, -1.0], [1.0, 0.0]]) @ x.T).T
+            res = np.einsum("ni,ni->n", nrm, FRx + shift - q)
+            J = np.stack([nrm[:, 0], nrm[:, 1], np.einsum("ni,ni->n", nrm, FRx),
+                          np.einsum("ni,ni->n", nrm, FRJx)], 1)
+            step = np.linalg.lstsq(J[keep], -res[keep], rcond=None)[0]
+            shift = shift + step[:2]
+            scale *= math.exp(step[2])
+            turn += step[3]
+            H = _similarity(scale, turn, shift)
+            curve, nrm = x @ H[:2, :2].T + shift, n @ (H[:2, :2] / scale).T
+            res = np.einsum("ni,ni->n", nrm, curve - q)
+            mad = 1.4826 * np.median(np.abs(res[keep])) + 1e-3
+            keep = found & (np.abs(res) < max(3 * mad, 0.3))
+            if np.abs(step).max() < 1e-6:
+                break
+    if keep.sum() < 0.5 * len(x):
+        return None
+    return scale, turn, shift, keep, res
+
+
+def register_wall(lum, wall, ellipse):
+    """The similarity map that lays ``wall``'s curve onto the edges of a top-down photo.
+
+    Arguments:
+        lum: (H, W) float32 linear luminance.
+        wall: the cavity (an ``AbstractWall``), its curve in the cavity frame (length
+            units).
+        ellipse: the outline's ``ImageEllipse`` (``outline.find_outlines`` or by hand):
+            where to start, its centre and mean size.
+
+    Returns:
+        ``Registration``, or None (module docstring: no edge of the wall's shape).
+    """
+    cx, cy, *_ = footprint_ellipse(wall)
+    radius = float(wall.mean_radius())
+
+    def curve(samples):
+        theta = np.linspace(-np.pi, np.pi, samples, endpoint=False)
+        return (np.asarray(wall.point(jnp.asarray(theta)), float) - (cx, cy),
+                np.stack([np.cos(theta), np.sin(theta)], 1))
+
+    (x, n), (xf, nf) = curve(_SAMPLES), curve(_NORMALS)
+    scale = math.sqrt(ellipse.axes[0] * ellipse.axes[1]) / radius
+    centre = np.asarray(ellipse.center, float)
+    size = scale * radius
+    # The found ellipse's centre and size may be several percent off a lobed wall's
+    # (scene 2026-17: 7 px of 142), enough to spoil the turn's grid: the turns are
+    # searched over shifts and sizes too, coarse to fine.
+    for blur, shift_grid, sizes in _LEVELS:
+        grad = _across(lum, max(1.0, blur * size))
+        g = size * shift_grid
+        shifts = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+        combos = [(scale * k, centre + d) for k in sizes for d in shifts]
+        score = np.abs(_scores(grad, x, n, [c[0] for c in combos], [c[1] for c in combos]))
+        scale, centre = combos[int(np.argmax(score.max(axis=1)))]
+    grad = _across(lum, max(1.0, 0.01 * size))
+    signed = _scores(grad, x, n, scale * _SIZES, np.broadcast_to(centre, (len(_SIZES), 2)))
+    # An edge along the curve stands far above the gradient's noise (10-90 times on the
+    # renders of tests/test_register.py and the population's lobed walls; a noise image
+    # gives 0.3-0.6).
+    noise = 1.4826 * np.median(np.abs(grad[0] - np.median(grad[0])))
+    if not np.abs(signed).max() > _CONTRAST * noise:
+        return None
+    i = _innermost(np.abs(signed).max(axis=1))
+    polarity = int(np.sign(signed[i][np.argmax(np.abs(signed[i]))]))
+    # a normal without an edge near the curve counts as one at the cap
+    cost = lambda f: np.mean(np.where(f[3], np.minimum(f[4] ** 2, _CAP_PX ** 2),  # noqa: E731
+                                      _CAP_PX ** 2))
+    fits = [_refine(lum, xf, nf, scale * _SIZES[i], t, centre,
+                    (max(3.0, 0.012 * size), 3.0, 3.0, 3.0), polarity)
+            for t in _best_turns(np.abs(signed[i]))]
+    fits = [f for f in fits if f is not None]
+    if not fits:
+        return None
+    scale, turn, shift, keep, res = min(fits, key=cost)
+    H = _similarity(scale, turn, shift - _similarity(scale, turn, 0.0)[:2, :2] @ (cx, cy))
+    return Registration(PlaneMap(H, "affine"), float(keep.mean()),
+                        float(np.sqrt(np.mean(res[keep] ** 2))),
+                        xf @ _similarity(scale, turn, shift)[:2, :2].T + shift)

@@ -1,0 +1,78 @@
+"""The wall's curve laid onto top-down renders of lobed (Fourier) walls (register_wall),
+against the render's camera: the true map from the cavity frame to pixels."""
+
+import numpy as np
+import pytest
+
+from caustic_fit import render
+from caustic_fit.photo.ellipse import ImageEllipse
+from caustic_fit.photo.image import to_luminance
+from caustic_fit.photo.outline import find_outlines
+from caustic_fit.photo.plane import plane_map
+from caustic_fit.photo.register import register_wall
+from caustic_fit.pipeline.measure import photo_ridges
+
+
+def lobed_scene(rim_mm, turn_deg, albedo):
+    """A Fourier wall of lobes 2.5% and 2% of R (orders 3 and 4), turned in the picture."""
+    return render.parse_scene({
+        "cavity": {"kind": "fourier", "r0": 40.0, "c3": 0.6, "s3": 0.8, "c4": -0.3, "s4": 0.72},
+        "source": {"kind": "point", "x": 9.0, "y": -6.0, "height": 70.0},
+        "optics": {"reflectivity": 0.8, "bounces": 2}, "scene": {"wall_height": 30.0},
+        "camera": {"kind": "orthographic", "width": 600, "height": 600, "px_per_mm": 6.0,
+                   "center_px": [290.0, 312.0], "rotation_deg": turn_deg},
+        "sensor": {"psf_sigma_px": 1.2, "read_noise": 0.01},
+        "extras": {"rim_width_mm": rim_mm, "floor_albedo": albedo},
+        "render": {"rays": 1_500_000, "seed": 3}})
+
+
+def map_error(pmap, scene):
+    """Max pixel error of the map over the wall's curve and the curve at half size."""
+    th = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    xy = np.asarray(scene.wall.point(th), float)
+    xy = np.concatenate([xy, 0.5 * xy])
+    true = np.asarray(scene.camera.project(xy))
+    return np.abs(pmap.to_image(xy) - true).max()
+
+
+# A rim band 2.4 mm (14 px) wide, or none; the floor darker or brighter than the rim.
+CASES = [(2.4, 37.0, 0.15), (0.0, -118.0, 0.4), (1.2, 200.0, 0.25)]
+
+
+@pytest.fixture(scope="module", params=CASES, ids=["band", "no-band", "thin-band"])
+def lobed(request):
+    scene = lobed_scene(*request.param)
+    return scene, to_luminance(render.render(scene).image, gamma=scene.sensor["gamma"])
+
+
+def test_register_finds_the_lobed_walls_map(lobed):
+    """The centre within 0.3 px and the scale within 0.1% (the outline's refinement is
+    good to 0.3 px and 0.2% on renders, bench_outline), and the turn, which only the lobes
+    show, within 0.2 deg: the map within 1 px everywhere on the floor (the bound a lamp
+    inside is judged by). The found ellipse's affine map is several px off (its axes
+    follow no lobe): the registration is needed."""
+    scene, lum = lobed
+    ell, _ = find_outlines(lum)
+    reg = register_wall(lum, scene.wall, ell)
+    assert reg is not None and reg.support > 0.7
+    H, cam = reg.plane_map.H, scene.camera
+    turn = np.degrees(np.arctan2(-H[1, 0], H[0, 0]) - float(cam.rotation))
+    assert np.hypot(*(H[:2, 2] - np.asarray(cam.center))) <= 0.3
+    assert abs(np.hypot(*H[:2, 0]) / float(cam.scale) - 1) <= 1e-3
+    assert abs((turn + 180) % 360 - 180) <= 0.2
+    assert map_error(reg.plane_map, scene) <= 1.0
+    assert map_error(plane_map(ell, scene.wall), scene) > 3.0
+
+
+def test_photo_ridges_maps_a_lobed_wall_by_its_curve(lobed):
+    scene, lum = lobed
+    _, pmap, ridges = photo_ridges(lum, scene.wall)
+    assert map_error(pmap, scene) <= 1.0
+    assert len(ridges) > 100
+
+
+def test_register_refuses_a_photo_without_the_wall():
+    """A flat image with noise holds no edge along half the curve: None, not a guess."""
+    scene = lobed_scene(0.0, 0.0, 0.2)
+    lum = np.random.default_rng(0).normal(0.2, 0.01, (600, 600)).astype(np.float32)
+    assert register_wall(lum, scene.wall, ImageEllipse.make((300, 300), (240, 240), 0)) is None
