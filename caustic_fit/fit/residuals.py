@@ -23,10 +23,10 @@ from caustic_fit.optics.numerics import dot, perp, safe_div, safe_sqrt
 from caustic_fit.optics.source import Source
 from caustic_fit.optics.wall import Circle
 
-__all__ = ["FRAME_FREE", "UNLIT_COST", "FitProblem", "SourceParams", "cauchy", "data_rows",
-           "distances", "lit_weights", "make_problem", "nearest_orders", "noise_scale",
-           "rim_shadow_seen",
-           "prior_rows", "residuals", "shadow_costs"]
+__all__ = ["FRAME_FREE", "UNLIT_COST", "FitProblem", "SourceParams", "cauchy",
+           "covered_shares", "data_rows", "distances", "lit_weights", "make_problem",
+           "nearest_orders", "noise_scale", "prior_rows", "residuals", "rim_shadow_seen",
+           "shadow_costs"]
 
 # Frame flags (shift x, shift y, rotation, log scale): 1 free, 0 held.
 FRAME_FREE = (1.0, 1.0, 1.0, 1.0)
@@ -354,6 +354,18 @@ def rim_shadow_seen(params, problem):
             & (coverage.reshape(model.drawn.shape) == 0))
     near = (win.path - lo[None]) < 10 * problem.noise
     return jnp.any(seen & near & (win.start > 0)[None])
+
+
+@eqx.filter_jit
+def covered_shares(params, problem):
+    """(N,) for each bounce order, the share of its drawn model samples (lit, where
+    ``shadowed``) with a ridge point within 3 noise widths; NaN where it draws none."""
+    model, lit = _curve(params, problem, problem.wall, problem.theta1)
+    drawn = model.drawn & (lit > 0.5) if problem.shadowed else model.drawn
+    _, coverage, _ = distances(params, problem)
+    near = drawn & (coverage.reshape(drawn.shape) == 0)
+    count = jnp.sum(drawn, axis=1)
+    return jnp.where(count > 0, jnp.sum(near, axis=1) / jnp.maximum(count, 1), jnp.nan)
 
 
 @eqx.filter_jit

@@ -8,22 +8,27 @@ bench_fourier_outline.py). ``register_wall`` finds instead the similarity (one s
 turn, a shift: a top-down view with square pixels) that lays the wall's own curve onto
 the outline's edges:
 
-1. The turn and the scale: the wall's curve, centred on the found ellipse, every 2
-   degrees and at sizes 0.95-1.09 of the ellipse's mean size, scored by the median over
-   the curve of the gradient across it (the luminance blurred by 1% of the size, so that
-   the coarse grid cannot fall between edges). A median asks for an edge along at least
-   half the curve: a caustic's arc, however bright, is not as long. Of the sizes whose
-   score is at least half the best, the smallest local maximum wins: the floor's edge
-   is the innermost of the curves of the wall's shape (the rim's outer edge is the
-   same curve a rim's width larger).
-2. Refinement: along 720 normals of the mapped curve the edge (``outline.normal_edges``,
-   as ``outline.refine`` does for an ellipse), and Gauss-Newton on the four parameters of
-   the edge points' distances along the normals, the points beyond 3 robust sigmas left
-   out; twice, with the search's half-length 1.2% of the size, then 3 px.
+1. Coarse to fine: the wall's curve, from the found ellipse's centre and mean size,
+   every 2 degrees of turn and over a grid of shifts and sizes (the luminance blurred by
+   3%, then 1%, of the size, so that the grid cannot fall between edges), scored by the
+   median over the curve of the gradient across it. A median asks for an edge along at
+   least half the curve: a caustic's arc, however bright, is not as long. The
+   ellipse's centre may be several px off a lobed wall's (scene 2026-17: 7 px of 142).
+2. At the best shift, the sizes 0.90-1.08: every maximum of the score (at least a
+   quarter of the best) is an edge of the wall's shape, the floor's edge or the rim
+   band's outer edge (the same curve a rim's width larger). Each is refined from its
+   six best turns: along 720 normals of the mapped curve the edge of the score's
+   polarity (``outline.normal_edges``, as ``outline.refine`` does for an ellipse), and
+   Gauss-Newton on the four parameters of the edges' distances along the normals, the
+   edges beyond 3 robust sigmas left out, four times with the search's half-length 1.2%
+   of the size, then 3 px. A curve is held where at least half of its normals have an
+   edge within 1.5 px.
+3. The best-held curve fixes the turn and the centre; at them the sizes are scanned and
+   refined again, and the innermost held curve is the floor's edge.
 
 Failure: ``register_wall`` returns None when no placement of the curve has an edge along
-it above 3 times the gradient's noise (its robust sigma over the image), or when fewer
-than half the normals hold an edge (the caller refuses the photo).
+it above 3 times the gradient's noise (its robust sigma over the image), or when no
+curve is held (the caller refuses the photo).
 """
 
 import dataclasses
@@ -48,7 +53,8 @@ _LEVELS = ((0.03, np.arange(-0.09, 0.0901, 0.03), (0.95, 1.0, 1.05)),
 _SAMPLES = 360  # curve samples of the coarse search
 _NORMALS = 720  # normals of the refinement
 _SIZES_APART = 3  # steps of _SIZES between two edges at least
-_WEAKEST = 0.25  # an edge's score against the best's, to count as the innermost
+_HELD = 0.5  # a curve's share of normals with an edge within _CAP_PX, at least
+_WEAKEST = 0.25  # a size's score against the best's, to count as an edge
 _STARTS = 6  # the best turns of the grid refined
 _APART = math.radians(10.0)  # how far apart they are at least
 _CONTRAST = 3.0  # the best curve's edge over the gradient's noise, at least
@@ -95,10 +101,10 @@ def _across(lum, sigma):
     return cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
 
 
-def _scores(grad, x, n, scales, shifts):
+def _scores(grad, x, n, scales, shifts, turns=_TURNS):
     """(C, T) median over the curve of the gradient across it (signed: + brighter
-    outside) for each (scale, shift) of C and each of the grid's T turns."""
-    c, s = np.cos(_TURNS), np.sin(_TURNS)
+    outside) for each (scale, shift) of C and each of T ``turns`` (radians)."""
+    c, s = np.cos(turns), np.sin(turns)
     FR = _F @ np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (T, 2, 2)
     xr = np.einsum("tij,nj->tni", FR, x)  # (T, N, 2) turned curve, unit scale
     nr = np.einsum("tij,nj->tni", FR, n)
@@ -110,13 +116,12 @@ def _scores(grad, x, n, scales, shifts):
     return np.median(mu * nr[None, ..., 0] + mv * nr[None, ..., 1], axis=2)
 
 
-def _innermost(score):
-    """Index of the smallest of a (C,) score's maxima (each the highest within
-    ``_SIZES_APART`` steps) that reaches ``_WEAKEST`` of its largest."""
+def _size_peaks(score):
+    """Indices, smallest first, of a (C,) score's maxima (each the highest within
+    ``_SIZES_APART`` steps) that reach ``_WEAKEST`` of its largest."""
     pad = np.pad(score, _SIZES_APART, constant_values=-np.inf)
     near = np.stack([pad[k:k + len(score)] for k in range(2 * _SIZES_APART + 1)])
-    return int(np.flatnonzero((score >= near.max(axis=0))
-                              & (score >= _WEAKEST * score.max()))[0])
+    return np.flatnonzero((score >= near.max(axis=0)) & (score >= _WEAKEST * score.max()))
 
 
 def _best_turns(row):
@@ -204,18 +209,35 @@ def register_wall(lum, wall, ellipse):
     noise = 1.4826 * np.median(np.abs(grad[0] - np.median(grad[0])))
     if not np.abs(signed).max() > _CONTRAST * noise:
         return None
-    i = _innermost(np.abs(signed).max(axis=1))
-    polarity = int(np.sign(signed[i][np.argmax(np.abs(signed[i]))]))
     # a normal without an edge near the curve counts as one at the cap
     cost = lambda f: np.mean(np.where(f[3], np.minimum(f[4] ** 2, _CAP_PX ** 2),  # noqa: E731
                                       _CAP_PX ** 2))
-    fits = [_refine(lum, xf, nf, scale * _SIZES[i], t, centre,
-                    (max(3.0, 0.012 * size), 3.0, 3.0, 3.0), polarity)
-            for t in _best_turns(np.abs(signed[i]))]
-    fits = [f for f in fits if f is not None]
-    if not fits:
+    fits = []
+    for i in _size_peaks(np.abs(signed).max(axis=1)):
+        polarity = int(np.sign(signed[i][np.argmax(np.abs(signed[i]))]))
+        starts = [_refine(lum, xf, nf, scale * _SIZES[i], t, centre,
+                          (max(3.0, 0.012 * size), 3.0, 3.0, 3.0), polarity)
+                  for t in _best_turns(np.abs(signed[i]))]
+        starts = [f for f in starts if f is not None]
+        if starts:
+            fits.append(min(starts, key=cost))
+    share = lambda f: float(np.mean(f[3] & (np.abs(f[4]) <= _CAP_PX)))  # noqa: E731
+    if not fits or max(map(share, fits)) < _HELD:
         return None
-    scale, turn, shift, keep, res = min(fits, key=cost)
+    # The best-held curve fixes the turn and the centre; at them, each edge of the wall's
+    # shape again, and the innermost that the edges hold along half its length.
+    best = max(fits, key=share)
+    scale, turn, centre = best[0], best[1], best[2]
+    signed = _scores(grad, x, n, scale * _SIZES, np.broadcast_to(centre, (len(_SIZES), 2)),
+                     turns=np.array([turn]))[:, 0]
+    fits = [best]
+    for i in _size_peaks(np.abs(signed)):
+        f = _refine(lum, xf, nf, scale * _SIZES[i], turn, centre, (3.0, 3.0, 3.0),
+                    int(np.sign(signed[i])))
+        if f is not None:
+            fits.append(f)
+    scale, turn, shift, keep, res = min((f for f in fits if share(f) >= _HELD),
+                                        key=lambda f: f[0])
     H = _similarity(scale, turn, shift - _similarity(scale, turn, 0.0)[:2, :2] @ (cx, cy))
     return Registration(PlaneMap(H, "affine"), float(keep.mean()),
                         float(np.sqrt(np.mean(res[keep] ** 2))),
