@@ -39,7 +39,8 @@ float32 image:
    0.765 (sqrt(s^2 + sigma^2) - sigma) toward the lit side. Rejected: points where a
    symmetric bump fits better (``symmetric_ratio``) and points whose position is
    uncertain by more than ``max_position_sigma`` (the faint streaks beyond cusps, a far
-   bounce under a wide PSF).
+   bounce under a wide PSF), or by more than twice the median of the photo's points
+   where that is larger (heavy noise makes every point less precise).
    Polylines are split where dropped points leave a jump and joined where their ends
    meet (``_join``) before the length test. With ``correct_bias=True`` (the default) the
    reported point is the fitted caustic position x0: the fit receives unbiased points and
@@ -76,6 +77,7 @@ MAX_POSITION_SIGMA = 0.4  # px: the least precise point kept (RidgeOptions)
 # the spread of ridge points about the true caustic over the standard error of the profile
 # fit computed as in _position_error: 1.3-3, about 2, on the renders of tests/test_ridges.py
 _POSITION_GAIN = 2.0
+_NOISY_CAP = 2.0  # the least precise point kept: at least this times the photo's median
 _NOISE_GAIN = 0.244  # std of s^1.5 * d2/dx2 (Gaussian s) of unit white noise, times s^1.5
 
 
@@ -107,7 +109,8 @@ class RidgeOptions:
         max_position_sigma: reject a point whose position along the normal is uncertain
             by more than this (px, one standard error from its profile fit): faint
             stretches (a far bounce under a wide PSF) give scattered points that add
-            little to a fit but noise to the ridge.
+            little to a fit but noise to the ridge. Where twice the median of the
+            photo's points is larger, that is the cap (a noisy photo).
 
     Values are checked by ``extract_ridges`` (``InputError`` for bad scales).
     """
@@ -678,7 +681,14 @@ def _fit_profiles(image, p, n, scale, line, noise, options, correct_bias):
     # (the parabola must not run to them)
     rss_p = np.where(fin, rss_p, np.max(np.where(fin, rss_p, 0.0), axis=1, keepdims=True))
     x_best = -side * PEAK_OFFSET * sig_line + centre + _parabola_min(rss_p, fine)
-    ok &= _position_error(rss_p, fine, noise, width) <= options.max_position_sigma
+    err = _position_error(rss_p, fine, noise, width)
+    # Under heavy noise every point is less precise: the cap follows the photo's own
+    # points (a dim caustic under 4% noise, population scene 2026-28: median 0.49 px, 82
+    # points kept at 0.4 px, 610 at twice the median; on the clean round-trip renders the
+    # median is 0.04-0.10 px and the cap stays).
+    e = err[ok & np.isfinite(err)]
+    cap = max(options.max_position_sigma, _NOISY_CAP * float(np.median(e)) if len(e) else 0.0)
+    ok &= err <= cap
     if not correct_bias:
         x_best = x_best + side * PEAK_OFFSET * sig_line  # the fitted profile's maximum
     pos = p + x_best[:, None] * n
