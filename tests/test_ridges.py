@@ -170,3 +170,21 @@ def test_best_scale_blocks_match_whole_image_filters():
     assert np.mean(got_which[mask] == which[mask]) > 0.999
     sel = got[mask]
     np.testing.assert_array_equal(sample, sel[::len(sel) // 1000])
+
+
+def test_noisy_photo_keeps_its_caustic(monkeypatch):
+    """Under heavy noise (12% read noise) every point is less precise: the fixed 0.4 px
+    cap on a point's position uncertainty kept 39 points covering 8% of the first bounce;
+    the cap that follows the photo's own median keeps four times as much (measured: 160
+    points, 41%), and the points kept stay good to the noise (median 0.33 px)."""
+    lum, doc = scene_render(1.2, read_noise=0.12)
+    t = doc["outline"]["plane"]["ellipse"]
+    e = ImageEllipse.make(t["center_px"], t["semi_axes_px"], t["angle_deg"])
+    band = wall_band_px(e)
+    mask = e.mask(lum.shape, band)
+    adaptive = summary(evaluate(extract_ridges(lum, mask).points, doc, band))
+    monkeypatch.setattr("caustic_fit.photo.ridges._NOISY_CAP", 0.0)
+    fixed = summary(evaluate(extract_ridges(lum, mask).points, doc, band))
+    print(adaptive, fixed)
+    assert fixed["coverage"] < 0.15
+    assert adaptive["coverage"] >= 0.35 and adaptive["median"] <= 0.4
