@@ -77,7 +77,8 @@ MAX_POSITION_SIGMA = 0.4  # px: the least precise point kept (RidgeOptions)
 # the spread of ridge points about the true caustic over the standard error of the profile
 # fit computed as in _position_error: 1.3-3, about 2, on the renders of tests/test_ridges.py
 _POSITION_GAIN = 2.0
-_NOISY_CAP = 2.0  # the least precise point kept: at least this times the photo's median
+_NOISY_CAP = 2.0  # the least precise point kept: at least this times the photo's median,
+_NOISY_CEILING = 1.0  # px, up to this
 _NOISE_GAIN = 0.244  # std of s^1.5 * d2/dx2 (Gaussian s) of unit white noise, times s^1.5
 
 
@@ -687,7 +688,8 @@ def _fit_profiles(image, p, n, scale, line, noise, options, correct_bias):
     # points kept at 0.4 px, 610 at twice the median; on the clean round-trip renders the
     # median is 0.04-0.10 px and the cap stays).
     e = err[ok & np.isfinite(err)]
-    cap = max(options.max_position_sigma, _NOISY_CAP * float(np.median(e)) if len(e) else 0.0)
+    cap = max(options.max_position_sigma,
+              min(_NOISY_CAP * float(np.median(e)) if len(e) else 0.0, _NOISY_CEILING))
     ok &= err <= cap
     if not correct_bias:
         x_best = x_best + side * PEAK_OFFSET * sig_line  # the fitted profile's maximum
