@@ -94,3 +94,16 @@ def test_a_comparable_alternative_elsewhere_is_refused_as_ambiguous(shadowed_fit
     assert not checked.converged and checked.message.startswith("ambiguous")
     assert ambiguity_checked(worse, 1.0).converged
     assert ambiguity_checked(same, 1.0).converged  # the same light found twice
+
+
+def test_an_alternative_drawing_the_same_caustics_widens_the_sigma(shadowed_fit):
+    """A comparable alternative 4 sigmas away in azimuth moves the caustics at the points
+    by about 4 / sqrt(P) of the noise: the photo cannot tell the two apart. The answer
+    stands, and its sigma spans the alternative."""
+    _, res = shadowed_fit
+    step = 4 * float(res.sigma.from_angle)
+    near = eqx.tree_at(lambda v: v.from_angle, res.params, res.params.from_angle + step)
+    checked = ambiguity_checked(dataclasses.replace(res, alternatives=[(near, 1.0)]), 1.0)
+    assert checked.converged
+    assert float(checked.sigma.from_angle) >= step
+    assert float(checked.sigma.inverse_distance) == pytest.approx(float(res.sigma.inverse_distance))

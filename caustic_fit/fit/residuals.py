@@ -25,8 +25,8 @@ from caustic_fit.optics.wall import Circle
 
 __all__ = ["FRAME_FREE", "UNLIT_COST", "FitProblem", "SourceParams", "cauchy",
            "covered_shares", "data_rows", "distances", "lit_weights", "make_problem",
-           "nearest_orders", "noise_scale", "prior_rows", "residuals", "rim_shadow_seen",
-           "shadow_costs"]
+           "nearest_orders", "noise_scale", "point_distances", "prior_rows", "residuals",
+           "rim_shadow_seen", "shadow_costs"]
 
 # Frame flags (shift x, shift y, rotation, log scale): 1 free, 0 held.
 FRAME_FREE = (1.0, 1.0, 1.0, 1.0)
@@ -354,6 +354,13 @@ def rim_shadow_seen(params, problem):
             & (coverage.reshape(model.drawn.shape) == 0))
     near = (win.path - lo[None]) < 10 * problem.noise
     return jnp.any(seen & near & (win.start > 0)[None])
+
+
+@eqx.filter_jit
+def point_distances(params, problem):
+    """(P,) signed distances of the ridge points to the drawn model caustics (padded
+    rows included), as ``distances`` gives them."""
+    return distances(params, problem)[0]
 
 
 @eqx.filter_jit

@@ -17,7 +17,12 @@ from jaxtyping import Float
 
 from caustic_fit.errors import RunError
 from caustic_fit.fit.reflectivity import ReflectivityOptions, estimate_reflectivity
-from caustic_fit.fit.residuals import covered_shares, nearest_orders, rim_shadow_seen
+from caustic_fit.fit.residuals import (
+    covered_shares,
+    nearest_orders,
+    point_distances,
+    rim_shadow_seen,
+)
 from caustic_fit.fit.source import (
     SourceFit,
     SourceFitOptions,
@@ -179,30 +184,64 @@ def _delta_chi2(ratio, res, tau):
     return (ratio - 1.0) * res.first_cost / (res.noise**2 * tau)
 
 
+def _same_on_photo(res: SourceFit, alt) -> bool:
+    """Whether an alternative light draws the best fit's caustics at the ridge points:
+    its distances differ from the best's by at most the points' robust noise at 90% of
+    the points within the Cauchy scale."""
+    d = res.distances
+    mine = np.abs(d) <= float(res.problem.robust_scale)
+    if not mine.any():
+        return False
+    other = np.asarray(point_distances(alt, res.problem))[: len(d)]
+    return float(np.percentile(np.abs(other - d)[mine], 90)) <= res.noise
+
+
+def _merged(res: SourceFit, alt) -> SourceFit:
+    """``res`` with the step to ``alt`` added to its covariance (and sigmas): the photo
+    cannot tell the two lights apart, so the answer's uncertainty spans both."""
+    step = jax.tree_util.tree_map(lambda a, b: np.asarray(a) - np.asarray(b), alt, res.params)
+    turn = float(np.angle(np.exp(1j * float(step.from_angle))))
+    step = eqx.tree_at(lambda t: t.from_angle, step, np.asarray(turn))
+    held = jax.tree_util.tree_map(lambda v: np.asarray(v) == 0, res.sigma)
+    step = jax.tree_util.tree_map(lambda v, h: np.where(h, 0.0, v), step, held)
+    flat, unravel = jax.flatten_util.ravel_pytree(step)
+    cov = res.covariance + np.outer(np.asarray(flat), np.asarray(flat))
+    sigma = unravel(jnp.asarray(np.sqrt(np.clip(np.diag(cov), 0.0, None))))
+    return dataclasses.replace(res, covariance=cov, sigma=sigma)
+
+
 def ambiguity_checked(res: SourceFit, tau: float) -> SourceFit:
     """``res`` refused as ambiguous where another solved start fits comparably.
 
     An alternative is comparable when its cost is within ``COMPARABLE_CHI2`` of the
     best's (``_delta_chi2``) and its light is elsewhere: more than 3 of the best fit's
-    sigmas away in from_angle or inverse_distance. Then no answer is given: converged is
-    False and the message, which starts with "ambiguous", names both lights.
+    sigmas away in from_angle or inverse_distance. Where it draws the same caustics at
+    the ridge points as the best, within their noise (``_same_on_photo``: two basins of
+    one answer, 0.4 px apart on round trip interior-03), the step to it is added to the
+    covariance (``_merged``) and the answer stands; otherwise no answer is given:
+    converged is False and the message, which starts with "ambiguous", names both
+    lights.
     """
     if not res.converged:
         return res
-    p, s = res.params, res.sigma
     for alt, ratio in res.alternatives:
+        p, s = res.params, res.sigma
         far = (abs(float(np.angle(np.exp(1j * float(alt.from_angle - p.from_angle)))))
                > 3 * float(s.from_angle)
                or abs(float(alt.inverse_distance - p.inverse_distance))
                > 3 * float(s.inverse_distance))
-        if far and _delta_chi2(ratio, res, tau) < COMPARABLE_CHI2:
-            message = (f"{AMBIGUOUS}: two lights fit the ridges comparably (from_deg "
-                       f"{math.degrees(float(p.from_angle)):.1f}, inverse_distance "
-                       f"{float(p.inverse_distance):.3f}; from_deg "
-                       f"{math.degrees(float(alt.from_angle)):.1f}, inverse_distance "
-                       f"{float(alt.inverse_distance):.3f}): more bounce orders or a wider "
-                       "view of the caustic would tell them apart")
-            return dataclasses.replace(res, converged=False, message=message)
+        if not (far and _delta_chi2(ratio, res, tau) < COMPARABLE_CHI2):
+            continue
+        if _same_on_photo(res, alt):
+            res = _merged(res, alt)
+            continue
+        message = (f"{AMBIGUOUS}: two lights fit the ridges comparably (from_deg "
+                   f"{math.degrees(float(p.from_angle)):.1f}, inverse_distance "
+                   f"{float(p.inverse_distance):.3f}; from_deg "
+                   f"{math.degrees(float(alt.from_angle)):.1f}, inverse_distance "
+                   f"{float(alt.inverse_distance):.3f}): more bounce orders or a wider "
+                   "view of the caustic would tell them apart")
+        return dataclasses.replace(res, converged=False, message=message)
     return res
 
 
