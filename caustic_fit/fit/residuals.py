@@ -24,7 +24,7 @@ from caustic_fit.optics.source import Source
 from caustic_fit.optics.wall import Circle
 
 __all__ = ["FRAME_FREE", "UNLIT_COST", "FitProblem", "SourceParams", "cauchy",
-           "covered_shares", "data_rows", "distances", "lit_weights", "make_problem",
+           "data_rows", "distances", "lit_weights", "make_problem",
            "nearest_orders", "noise_scale", "point_distances", "prior_rows", "residuals",
            "rim_shadow_seen", "shadow_costs"]
 
@@ -361,18 +361,6 @@ def point_distances(params, problem):
     """(P,) signed distances of the ridge points to the drawn model caustics (padded
     rows included), as ``distances`` gives them."""
     return distances(params, problem)[0]
-
-
-@eqx.filter_jit
-def covered_shares(params, problem):
-    """(N,) for each bounce order, the share of its drawn model samples (lit, where
-    ``shadowed``) with a ridge point within 3 noise widths; NaN where it draws none."""
-    model, lit = _curve(params, problem, problem.wall, problem.theta1)
-    drawn = model.drawn & (lit > 0.5) if problem.shadowed else model.drawn
-    _, coverage, _ = distances(params, problem)
-    near = drawn & (coverage.reshape(drawn.shape) == 0)
-    count = jnp.sum(drawn, axis=1)
-    return jnp.where(count > 0, jnp.sum(near, axis=1) / jnp.maximum(count, 1), jnp.nan)
 
 
 @eqx.filter_jit

@@ -18,7 +18,6 @@ from jaxtyping import Float
 from caustic_fit.errors import RunError
 from caustic_fit.fit.reflectivity import ReflectivityOptions, estimate_reflectivity
 from caustic_fit.fit.residuals import (
-    covered_shares,
     nearest_orders,
     point_distances,
     rim_shadow_seen,
@@ -157,9 +156,6 @@ def photo_doc(photo, m, wall, res, bounces, d, inlier, tau, refl):
         "fit": {"converged": res.converged,
                 "rms_px": float(np.sqrt(np.mean(d[inlier] ** 2))) if inlier.any() else None,
                 "points": int(len(m.points)), "inliers": int(inlier.sum()), "bounces": bounces,
-                # each order's drawn caustic with ridge points along it (null: none drawn)
-                "covered": [float(c) for c in np.asarray(covered_shares(res.params,
-                                                                        res.problem))],
                 "noise_px": res.noise * scale, "correlation_factor": tau,
                 "cost": res.cost, "start_cost": res.start_cost, "steps": res.steps,
                 "frame": _frame_doc(res.params, res.problem),

@@ -195,9 +195,8 @@ def run_population(n: int, seed: int, settings, done=None) -> list[dict]:
 
     Returns:
         one row per scene: {"name", "categories", "status", "error", "error_sigma",
-        "reason", "truth", "source", "light_3d", "inlier_fraction", "covered"} (the
-        share of the ridge points on the fitted caustic, and of each order's drawn
-        caustic with ridge points along it); ``done(label)`` is called after each.
+        "reason", "truth", "source", "light_3d", "inlier_fraction"} (the share of the
+        ridge points on the fitted caustic); ``done(label)`` is called after each.
     """
     rows = []
     for i in range(n):
@@ -212,7 +211,6 @@ def run_population(n: int, seed: int, settings, done=None) -> list[dict]:
                      "truth": row["truth"], "source": row.get("source"),
                      "inlier_fraction": (row["inliers"] / row["points"]
                                          if row.get("points") else None),
-                     "covered": row.get("covered"),
                      "light_3d": light_error(row)})
         if done is not None:
             done(name)

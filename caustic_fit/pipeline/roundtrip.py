@@ -92,7 +92,6 @@ def trip(scene, label, settings, seed=None, rays=None, photo=None, keep=False, *
                source=doc["source"], reflectivity=doc["reflectivity"],
                rms_px=doc["fit"]["rms_px"], px_per_mm=px_per_unit(pf.plane_map),
                points=doc["fit"]["points"], inliers=doc["fit"]["inliers"],
-               covered=doc["fit"]["covered"],
                alternatives=doc["fit"]["alternatives"], ambiguous=doc["fit"]["ambiguous"],
                light_3d=doc["light_3d"])
     t, s = row["truth"], doc["source"]
