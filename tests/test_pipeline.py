@@ -130,6 +130,9 @@ def test_every_pipeline_file_has_every_setting(name):
     assert np.all(np.diff(settings.starts.inverse_distances) > 0)
 
 
+# about 25-40 s; the roundtrip command end to end is also test_population's, the 3D
+# window's round trip test_a_deep_cup_under_a_low_sun_is_right_with_its_elevation's
+@pytest.mark.slow
 def test_roundtrip_prints_truth_against_estimate(capsys, tmp_path):
     scene = tmp_path / "cup.toml"
     lines = []

@@ -36,10 +36,14 @@ def map_error(pmap, scene):
 
 
 # A rim band 2.4 mm (14 px) wide, or none; the floor darker or brighter than the rim.
-CASES = [(2.4, 37.0, 0.15), (0.0, -118.0, 0.4), (1.2, 200.0, 0.25)]
+# The wide band and the thin one in the default suite (the thin one is the hardest: its
+# two edges 7 px apart); no band at all with -m slow.
+CASES = [pytest.param((2.4, 37.0, 0.15), id="band"),
+         pytest.param((0.0, -118.0, 0.4), id="no-band", marks=pytest.mark.slow),
+         pytest.param((1.2, 200.0, 0.25), id="thin-band")]
 
 
-@pytest.fixture(scope="module", params=CASES, ids=["band", "no-band", "thin-band"])
+@pytest.fixture(scope="module", params=CASES)
 def lobed(request):
     scene = lobed_scene(*request.param)
     return scene, to_luminance(render.render(scene).image, gamma=scene.sensor["gamma"])
