@@ -15,8 +15,6 @@ Usage: python benchmarks/bench_fourier_outline.py [--scenes 30] [--seed 2026]
 import argparse
 import math
 
-import numpy as np
-
 import caustic_fit
 from caustic_fit.errors import RunError
 from caustic_fit.photo.image import to_luminance
@@ -25,16 +23,9 @@ from caustic_fit.photo.plane import footprint_ellipse, plane_map
 from caustic_fit.photo.register import register_wall
 from caustic_fit.pipeline.population import draw_scene
 from caustic_fit.render import parse_scene, render
+from caustic_fit.truth import map_error
 
 caustic_fit.configure()  # float64, one CPU device per core, the compile cache
-
-
-def map_error(pmap, scene):
-    """Largest px error of a map over the wall's curve and the curve at half size."""
-    th = np.linspace(-np.pi, np.pi, 360, endpoint=False)
-    xy = np.asarray(scene.wall.point(th), float)
-    xy = np.concatenate([xy, 0.5 * xy])
-    return np.abs(pmap.to_image(xy) - np.asarray(scene.camera.project(xy))).max()
 
 
 def main():

@@ -28,8 +28,8 @@ import numpy as np
 from caustic_fit.optics import caustic as model
 from caustic_fit.render import Orthographic, Pinhole, WallKernel, camera_matrix
 
-__all__ = ["TRUTH_SAMPLES", "camera_dict", "caustic_truth", "lit_flags", "outline", "project",
-           "sidecar", "visible_flags"]
+__all__ = ["TRUTH_SAMPLES", "camera_dict", "caustic_truth", "lit_flags", "map_error",
+           "outline", "project", "sidecar", "visible_flags"]
 
 TRUTH_SAMPLES = 2048  # first-hit angles of the model's caustics in the sidecar
 
@@ -108,6 +108,15 @@ def visible_flags(scene, points):
     P = points + t * (C[:2] - points)  # where the line of sight is at the rim's height
     kernel = WallKernel.from_wall(scene.wall, dtype=jnp.float64)
     return np.asarray(kernel.inside(*kernel.to_local(P[..., 0], P[..., 1])))
+
+
+def map_error(pmap, scene):
+    """Largest px error of a plane map (``photo.plane.PlaneMap``) against the scene's
+    camera, over the wall's curve and the curve at half size (the floor)."""
+    th = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    xy = np.asarray(scene.wall.point(jnp.asarray(th)), float)
+    xy = np.concatenate([xy, 0.5 * xy])
+    return float(np.abs(pmap.to_image(xy) - project(scene, xy)).max())
 
 
 def project(scene, xy, z=0.0):

@@ -11,6 +11,7 @@ from caustic_fit.photo.outline import find_outlines
 from caustic_fit.photo.plane import plane_map
 from caustic_fit.photo.register import register_wall
 from caustic_fit.pipeline.measure import photo_ridges
+from caustic_fit.truth import map_error
 
 
 def lobed_scene(rim_mm, turn_deg, albedo):
@@ -24,15 +25,6 @@ def lobed_scene(rim_mm, turn_deg, albedo):
         "sensor": {"psf_sigma_px": 1.2, "read_noise": 0.01},
         "extras": {"rim_width_mm": rim_mm, "floor_albedo": albedo},
         "render": {"rays": 1_500_000, "seed": 3}})
-
-
-def map_error(pmap, scene):
-    """Max pixel error of the map over the wall's curve and the curve at half size."""
-    th = np.linspace(-np.pi, np.pi, 360, endpoint=False)
-    xy = np.asarray(scene.wall.point(th), float)
-    xy = np.concatenate([xy, 0.5 * xy])
-    true = np.asarray(scene.camera.project(xy))
-    return np.abs(pmap.to_image(xy) - true).max()
 
 
 # A rim band 2.4 mm (14 px) wide, or none; the floor darker or brighter than the rim.

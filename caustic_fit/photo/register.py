@@ -58,7 +58,7 @@ _WEAKEST = 0.25  # a size's score against the best's, to count as an edge
 _STARTS = 6  # the best turns of the grid refined
 _APART = math.radians(10.0)  # how far apart they are at least
 _CONTRAST = 3.0  # the best curve's edge over the gradient's noise, at least
-_CAP_PX = 1.5  # a start's cost: the mean squared distance of the edges, capped
+_CAP_PX = 1.5  # px: an edge this near the curve holds it; farther ones cost this much
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,6 +93,12 @@ def _similarity(scale, turn, shift):
     H = np.eye(3)
     H[:2, :2], H[:2, 2] = L, shift
     return H
+
+
+def _placed(x, n, scale, turn, shift):
+    """The curve x (N, 2) and its unit normals n (N, 2) under the similarity, px."""
+    L = _similarity(scale, turn, shift)[:2, :2]
+    return x @ L.T + shift, n @ (L / scale).T
 
 
 def _across(lum, sigma):
@@ -138,15 +144,15 @@ def _refine(lum, x, n, scale, turn, shift, halves, polarity):
     each of ``halves`` px in turn: (scale, turn, shift, keep, residuals px), or None when
     fewer than half of the normals hold an edge."""
     for half in halves:
-        H = _similarity(scale, turn, shift)
-        curve, nrm = x @ H[:2, :2].T + shift, n @ (H[:2, :2] / scale).T
+        curve, nrm = _placed(x, n, scale, turn, shift)
         q, found = normal_edges(lum, curve, nrm, half, polarity=polarity)
         keep = found
         for _ in range(6):
             if keep.sum() < 0.5 * len(x):
                 return None
-            FRx = (H[:2, :2] @ x.T).T  # s F R x
-            FRJx = (H[:2, :2] @ np.array([[0.0, -1.0], [1.0, 0.0]]) @ x.T).T
+            L = _similarity(scale, turn, shift)[:2, :2]
+            FRx = x @ L.T  # s F R x
+            FRJx = x @ (L @ np.array([[0.0, -1.0], [1.0, 0.0]])).T
             res = np.einsum("ni,ni->n", nrm, FRx + shift - q)
             J = np.stack([nrm[:, 0], nrm[:, 1], np.einsum("ni,ni->n", nrm, FRx),
                           np.einsum("ni,ni->n", nrm, FRJx)], 1)
@@ -154,8 +160,7 @@ def _refine(lum, x, n, scale, turn, shift, halves, polarity):
             shift = shift + step[:2]
             scale *= math.exp(step[2])
             turn += step[3]
-            H = _similarity(scale, turn, shift)
-            curve, nrm = x @ H[:2, :2].T + shift, n @ (H[:2, :2] / scale).T
+            curve, nrm = _placed(x, n, scale, turn, shift)
             res = np.einsum("ni,ni->n", nrm, curve - q)
             mad = 1.4826 * np.median(np.abs(res[keep])) + 1e-3
             keep = found & (np.abs(res) < max(3 * mad, 0.3))
@@ -241,4 +246,4 @@ def register_wall(lum, wall, ellipse):
     H = _similarity(scale, turn, shift - _similarity(scale, turn, 0.0)[:2, :2] @ (cx, cy))
     return Registration(PlaneMap(H, "affine"), float(keep.mean()),
                         float(np.sqrt(np.mean(res[keep] ** 2))),
-                        xf @ _similarity(scale, turn, shift)[:2, :2].T + shift)
+                        _placed(xf, nf, scale, turn, shift)[0])
