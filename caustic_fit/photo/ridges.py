@@ -684,9 +684,9 @@ def _fit_profiles(image, p, n, scale, line, noise, options, correct_bias):
     x_best = -side * PEAK_OFFSET * sig_line + centre + _parabola_min(rss_p, fine)
     err = _position_error(rss_p, fine, noise, width)
     # Under heavy noise every point is less precise: the cap follows the photo's own
-    # points (a dim caustic under 4% noise, population scene 2026-28: median 0.49 px, 82
-    # points kept at 0.4 px, 610 at twice the median; on the clean round-trip renders the
-    # median is 0.04-0.10 px and the cap stays).
+    # points (a dim caustic under 4% noise, population scene 2026-28: 82 points kept at
+    # 0.4 px, 489 with this cap, benchmarks/bench_noisy_ridges.py; on the clean
+    # round-trip renders the median is about 0.1 px or less and the cap stays).
     e = err[ok & np.isfinite(err)]
     cap = max(options.max_position_sigma,
               min(_NOISY_CAP * float(np.median(e)) if len(e) else 0.0, _NOISY_CEILING))
