@@ -7,7 +7,10 @@ above the rim, the sun at 40 degrees. The geometry given to the estimator is the
 truth. The outside lamp is also run with the rim height known (``wall_height``), which
 fixes the lamp height from the lit range. Prints one line per case:
 
-    source  r_true  r_est +- sigma  (r_est - r_true) / sigma  H_fit  bounces  points
+    source  r_true  r_est +- sigma  (r_est - r_true) / sigma  H_fit  bounces  points  (seconds)
+
+the seconds being the estimate's alone (the render not included), and at the end the rms pull
+and the median seconds after the first case.
 
 Run: .venv/bin/python benchmarks/bench_reflectivity.py [--rays N] [--seed S]
 """
@@ -45,12 +48,15 @@ def make_scene(source, r, rays, seed, psf=1.5, bounces=2):
 
 
 def run_case(scene, **options):
+    """(the estimate, the seconds it took: the render not included)."""
     res = render.render(scene)
     lum = to_luminance(res.image, gamma=2.2)
     cam = scene.camera
-    return estimate_reflectivity(lum, lambda xy: np.asarray(cam.project(jnp.asarray(xy))),
-                                 scene.wall, scene.source, scene.bounces,
-                                 ReflectivityOptions(**options))
+    t = time.perf_counter()
+    e = estimate_reflectivity(lum, lambda xy: np.asarray(cam.project(jnp.asarray(xy))),
+                              scene.wall, scene.source, scene.bounces,
+                              ReflectivityOptions(**options))
+    return e, time.perf_counter() - t
 
 
 def main():
@@ -59,26 +65,28 @@ def main():
     ap.add_argument("--seed", type=int, default=3)
     args = ap.parse_args()
     print(f"{'source':<22} {'r':>4} {'estimate':>16} {'pull':>6} {'H_fit':>7}  bounces points")
-    pulls = []
+    pulls, times = [], []
     cases = [(s, {}) for s in SOURCES] + [("outside", {"wall_height": 70.0})]
     for source, options in cases:
         for r in (0.5, 0.7, 0.9):
             scene = make_scene(source, r, int(args.rays), args.seed)
-            t = time.perf_counter()
-            e = run_case(scene, **options)
+            e, seconds = run_case(scene, **options)
             label = source + (" (rim known)" if options else "")
             if e.value is None:
                 print(f"{label:<22} {r:4.2f} {'None':>16}  {e.reason}")
                 continue
             pull = (e.value - r) / e.sigma if e.sigma else float("nan")
             pulls.append(pull)
+            times.append(seconds)
             h = "-" if e.height is None else f"{e.height:.0f}"
             print(f"{label:<22} {r:4.2f} {e.value:7.3f} +- {e.sigma:5.3f} {pull:6.2f} "
                   f"{h:>7}  {e.bounces_used} {e.points_used}  "
-                  f"({time.perf_counter() - t:.0f} s)",
+                  f"({seconds:.2f} s)",
                   flush=True)
     if pulls:
-        print(f"rms pull over {len(pulls)} cases: {np.sqrt(np.mean(np.square(pulls))):.2f}")
+        print(f"rms pull over {len(pulls)} cases: {np.sqrt(np.mean(np.square(pulls))):.2f}; "
+              f"the estimate (render not included) median {np.median(times[1:]):.2f} s after "
+              "the first")
 
 
 if __name__ == "__main__":

@@ -101,7 +101,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.optimize import minimize
+from scipy.optimize import least_squares, minimize_scalar
 from scipy.spatial import cKDTree
 
 from caustic_fit.optics import caustic as model
@@ -812,11 +812,40 @@ def _profiled_rss(x, B, wgt, k, f, ell, parallel):
     return float(np.sum(wgt * (B - c * m) ** 2)), c
 
 
-def _rss_of_free(free, cost, fixed_logH):
-    """``cost``'s rss at the free parameters of a Nelder-Mead search: (log r,) with log H
-    held at ``fixed_logH``, or (log r, log H) when that is None."""
-    x = free if fixed_logH is None else (free[0], fixed_logH)
-    return cost(x)[0]
+def _weighted_residuals(x, cost):
+    """The weighted residuals sqrt(wgt) (B - c m) of ``cost`` (a ``_profiled_rss``
+    partial) at x = (log r, log H), c profiled out."""
+    a = cost.keywords
+    m = _bounce_model(x[0], x[1], a["k"], a["f"], a["ell"], a["parallel"])
+    c = cost(x)[1]
+    return np.sqrt(a["wgt"]) * (a["B"] - c * m)
+
+
+def _grid_start(B, wgt, k, f, ell, parallel, scale):
+    """The best (log r, log H) of a grid (r 0.05-1.3; H 0.02-50 times ``scale``, 0 for
+    the sun), c profiled out, in one array expression."""
+    lr = np.log(np.linspace(0.05, 1.3, 26))
+    lh = np.zeros(1) if parallel else np.log(scale * np.geomspace(0.02, 50, 41))
+    w = np.ones((1, len(ell))) if parallel else lamp_weight(ell[None], np.exp(lh)[:, None])
+    m = np.exp(np.multiply.outer(lr, k))[:, None, :] * f * w[None]  # (r, H, points)
+    c = np.sum(wgt * B * m, -1) / np.maximum(np.sum(wgt * m * m, -1), 1e-300)
+    rss = np.sum(wgt * (B - c[..., None] * m) ** 2, -1)
+    i, j = np.unravel_index(np.argmin(rss), rss.shape)
+    return float(lr[i]), float(lh[j])
+
+
+def _rss_of_log_r(log_r, cost, log_h):
+    """``cost``'s rss at log r with log H held at ``log_h``."""
+    return cost((log_r, log_h))[0]
+
+
+def _best_log_r(cost, log_h, start):
+    """The log r that minimises ``cost`` with log H held at ``log_h``: Brent's method from
+    a bracket about ``start`` (a one-dimensional search takes a few tens of evaluations
+    where a Nelder-Mead simplex took a few hundred)."""
+    res = minimize_scalar(_rss_of_log_r, bracket=(start - 0.05, start + 0.05), args=(cost, log_h),
+                          method="brent", options=dict(xtol=1e-8))
+    return float(res.x)
 
 
 def _fit(B, err, k, f, ell, parallel, start=None, height=None):
@@ -827,26 +856,21 @@ def _fit(B, err, k, f, ell, parallel, start=None, height=None):
     scale = float(np.median(ell))
     if height is not None and not parallel:  # a known lamp height: fit r alone
         lh = math.log(height)
-        res = minimize(_rss_of_free, [0.0 if start is None else start[0]], args=(cost, lh),
-                       method="Nelder-Mead", options=dict(xatol=1e-6, fatol=1e-12, maxiter=400))
-        x = (res.x[0], lh)
+        x = (_best_log_r(cost, lh, 0.0 if start is None else start[0]), lh)
         rss, c = cost(x)
         return math.exp(x[0]), height, c, rss, x
     if start is None:
-        lr = np.log(np.linspace(0.05, 1.3, 26))
-        lh = [0.0] if parallel else np.log(scale * np.geomspace(0.02, 50, 41))
-        grid = [(cost((a, b))[0], a, b) for a in lr for b in lh]
-        _, a, b = min(grid)
-        start = (a, b)
+        start = _grid_start(B, wgt, k, f, ell, parallel, scale)
     if parallel:
-        res = minimize(_rss_of_free, [start[0]], args=(cost, 0.0), method="Nelder-Mead",
-                       options=dict(xatol=1e-6, fatol=1e-12, maxiter=400))
-        x = (res.x[0], 0.0)
+        x = (_best_log_r(cost, 0.0, start[0]), 0.0)
     else:
-        res = minimize(_rss_of_free, list(start), args=(cost, None), method="Nelder-Mead",
-                       options=dict(xatol=1e-6, fatol=1e-12, maxiter=800))
+        # Levenberg-Marquardt on the weighted residuals, c profiled out (variable
+        # projection): a few tens of evaluations where a Nelder-Mead simplex took hundreds
+        res = least_squares(_weighted_residuals, np.asarray(start, float), method="lm",
+                            args=(cost,), xtol=1e-10, ftol=1e-12)
         # keep H within the searched range: outside it, H has no say (it cancels)
-        x = (res.x[0], float(np.clip(res.x[1], math.log(scale * 0.01), math.log(scale * 100))))
+        x = (float(res.x[0]),
+             float(np.clip(res.x[1], math.log(scale * 0.01), math.log(scale * 100))))
     rss, c = cost(x)
     return math.exp(x[0]), (None if parallel else math.exp(x[1])), c, rss, x
 
