@@ -19,7 +19,9 @@ from caustic_fit.pipeline import roundtrip
 caustic_fit.configure()  # float64, one CPU device per core, the compile cache
 
 
-def summary(rows):
+def summary(rows, first_compiles=True):
+    """The summary lines of the round-trip rows; the per-photo time leaves out the first
+    photo's unless ``first_compiles`` is False (the rows all came after a warm-up)."""
     lines = []
     inside = [r for r in rows if r["scene"].startswith("interior")]
     err = [r["position_error_px"] for r in inside if "position_error_px" in r]
@@ -45,8 +47,9 @@ def summary(rows):
     lines.append(f"|error| / sigma of from_deg: median {np.median(z):.2f} (bias included; "
                  "the spread over noise is benchmarks/bench_fit_sigma.py)")
     fit_s = [r["fit_s"] for r in rows if "fit_s" in r]
+    counted = fit_s[1:] if first_compiles else fit_s
     lines.append(f"estimate-source per photo (in-process, after the first): median "
-                 f"{np.median(fit_s[1:]):.2f} s")
+                 f"{np.median(counted):.2f} s")
     return "\n".join(lines)
 
 

@@ -34,3 +34,38 @@ def test_fit_recovers_a_known_source(from_angle, inverse_distance):
     assert abs(float(p.inverse_distance) - inverse_distance) < 4 * float(s.inverse_distance)
     assert float(s.from_angle) < 1e-3 and float(s.inverse_distance) < 2e-2  # not blown up
 
+
+
+@pytest.mark.parametrize("q, sigma_q, sigma_angle", [(0.0, 0.01, 0.02), (0.5, 0.02, 0.01),
+                                                     (2.5, 0.05, 0.03), (12.0, 0.5, 0.5)])
+def test_light_spread_is_the_spread_of_the_lights_direction(q, sigma_q, sigma_angle):
+    # Monte Carlo reference: draw (from_angle, inverse_distance) from the Gaussian of the
+    # sigmas and take the rms angle of the unit vectors (cos a, sin a, q) / |.| from the
+    # mean light's. 20000 draws: the rms is known to ~1%, and the first-order formula
+    # holds to a few % while the sigmas stay small against 1 + q^2 (5% stated).
+    rng = np.random.default_rng(11)
+    a = rng.normal(0.3, sigma_angle, 20000)
+    qq = rng.normal(q, sigma_q, 20000)
+    u = np.stack([np.cos(a), np.sin(a), qq]) / np.sqrt(1 + qq * qq)
+    mid = np.array([np.cos(0.3), np.sin(0.3), q]) / np.sqrt(1 + q * q)
+    rms = np.sqrt(np.mean(np.arccos(np.clip(mid @ u, -1, 1)) ** 2))
+    assert fit.source.light_spread(q, sigma_q, sigma_angle) == pytest.approx(rms, rel=0.05)
+
+
+def test_a_light_the_ridges_do_not_pin_is_refused(monkeypatch):
+    # A lamp inside fitted on its whole caustic is pinned to ~0.1 deg of direction; with
+    # the limit set below that, the same fit is refused, and says why.
+    wall = cf.Circle(300.0)
+    truth = cf.Source.polar(0.8, 1.6, wall)
+    curve = cf.caustics(wall, truth, theta_grid(3000), 1)
+    clean = np.asarray(curve.points[0])[np.asarray(curve.drawn[0])]
+    rng = np.random.default_rng(7)
+    points = clean[rng.choice(len(clean), 600, replace=False)] + rng.normal(0, 0.3, (600, 2))
+    res = fit.fit_source(points, wall, bounces=1)
+    s = res.sigma
+    spread = fit.source.light_spread(float(res.params.inverse_distance),
+                                     float(s.inverse_distance), float(s.from_angle))
+    assert res.converged and spread < fit.source.MAX_LIGHT_SPREAD / 10
+    monkeypatch.setattr(fit.source, "MAX_LIGHT_SPREAD", spread / 2)
+    res = fit.fit_source(points, wall, bounces=1)
+    assert not res.converged and "do not pin the light" in res.message

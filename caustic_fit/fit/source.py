@@ -13,10 +13,11 @@ robust residual variance, inflated by the residuals' correlation along the ridge
 points along its caustic's normal would move (``SourceFitOptions.ridge_bias``).
 """
 
-__all__ = ["SourceFit", "SourceFitOptions", "correlation_factor", "fit_source", "normalized",
-           "shadow_grid", "start_grid"]
+__all__ = ["MAX_LIGHT_SPREAD", "SourceFit", "SourceFitOptions", "correlation_factor",
+           "fit_source", "light_spread", "normalized", "shadow_grid", "start_grid"]
 
 import dataclasses
+import time
 
 import equinox as eqx
 import jax
@@ -34,6 +35,7 @@ from caustic_fit.fit.residuals import (
     make_problem,
     nearest_orders,
     noise_scale,
+    point_distances,
     residuals,
     shadow_costs,
 )
@@ -183,7 +185,9 @@ class SourceFitOptions:
             on ``score_points`` of the points (evenly thinned) with the Cauchy scale
             ``score_scale`` (fraction of the mean radius) and the coverage weight
             ``score_coverage`` (per ``REFERENCE_SAMPLES`` samples of each order); LM
-            runs from the ``keep`` best that differ from each other.
+            runs from the ``keep`` best that differ from each other, loosely, on
+            ``loose_points`` of the points (evenly thinned; 0: all), then the best of
+            them is polished on all.
         rtol, atol, max_steps: LM settings (the nearest-point assignment changes in
             jumps, so the last digits come slowly).
         polish_scale: the polish's Cauchy scale, in robust sigmas (1.4826 times the
@@ -210,6 +214,7 @@ class SourceFitOptions:
     score_scale: float = 0.05
     score_coverage: float = 1.0
     score_points: int = 256
+    loose_points: int = 256
     rtol: float = 1e-6
     atol: float = 1e-8
     max_steps: int = 200
@@ -249,6 +254,8 @@ class SourceFit:
         bias_covariance: the part of ``covariance`` that the ridges' systematic offset
             (``options.ridge_bias``) contributes (zeros without it); the rest is the
             noise's, which a spread over noise realisations measures.
+        seconds: wall time of the fit's stages ("search", "loose solves", "polish" (with
+            the shadow's profile), "sigmas").
     """
 
     params: SourceParams
@@ -268,6 +275,7 @@ class SourceFit:
     shadow_bounded: bool = False
     correlation: float = 1.0
     bias_covariance: np.ndarray | None = None
+    seconds: dict = dataclasses.field(default_factory=dict)
 
 
 def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int = 1,
@@ -291,17 +299,25 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     shadowed = bool(o.shadows)
     problem = make_problem(points, wall, bounces, o.samples, o.robust_scale,
                            o.coverage_weight, o.frame_sigma, shadowed=shadowed)
+    clock = [time.perf_counter()]
     starts, chosen = _search(points, wall, bounces, o)
+    clock.append(time.perf_counter())
     # The starts are solved loosely (their basins are told apart long before the last
-    # digits), then the best is polished; the tolerances are traced, so one compiled
-    # solver serves both.
+    # digits), on a few of the points (a step's cost grows with them, and the basin is
+    # the same), then the best is polished on all; the tolerances are traced, so one
+    # compiled solver serves both where the counts are alike.
     loose = (jnp.asarray(max(o.rtol, 1e-3)), jnp.asarray(max(o.atol, 1e-5)), o.max_steps)
-    solved = [_source_solve(take(starts, i), take(starts, i), problem, *loose)
+    rough = _thinned_problem(points, wall, bounces, o, problem)
+    solved = [_source_solve(take(starts, i), take(starts, i), rough, *loose)
               for i in chosen]
     cost = np.array([float(s["cost"]) if np.isfinite(float(s["cost"])) else np.inf
                      for s in solved])
     best = int(np.argmin(cost))
     first = solved[best]
+    clock.append(time.perf_counter())
+    if rough is not problem:
+        first = dict(first, noise=noise_scale(first["value"], problem),
+                     distances=point_distances(first["value"], problem))
     # Second pass: the priors weighted by the residual scale the data show.
     radius = float(wall.mean_radius())
     noise = max(float(first["noise"]), 1e-9 * radius)
@@ -322,6 +338,8 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     if shadowed:
         out, profile, more, bounded = _profiled(out, origin, problem, o, tight)
         steps += more
+    float(out["cost"])  # the polish's value is needed now: its time ends here
+    clock.append(time.perf_counter())
     # Neighbouring ridge points share their noise: the sigmas of independent rows are
     # inflated by the residuals' correlation along the ridges (only the points within
     # the Cauchy scale: an outlier's offset is no noise).
@@ -334,11 +352,8 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     params, sigma, final = out["value"], out["sigma"], float(out["cost"])
     failed = first["result"] if first["result"] != optx.RESULTS.successful else out["result"]
     converged, message = verdict(failed, final, float(out["origin_cost"]), (params, sigma))
-    q, sq = float(params.inverse_distance), float(sigma.inverse_distance)
-    if converged and q < -3 * sq:
-        # No lamp or sun sends converging light; within its sigma of 0 it is parallel light.
-        converged, message = False, (f"the fitted light converges (inverse_distance {q:.4f} "
-                                     f"+- {sq:.4f} < 0): no lamp or sun fits the ridges")
+    if converged:
+        converged, message = _light_verdict(params, sigma)
     close = [(normalized(solved[i]["value"]), float(cost[i] / cost[best]))
              for i in range(len(solved))
              if i != best and cost[i] <= 1.05 * cost[best] and _differs(solved[i]["value"], params)]
@@ -349,7 +364,54 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
         distances=np.asarray(out["distances"])[: len(points)], problem=problem,
         profile=profile, first_cost=float(cost[best]),
         shadow_bounded=bounded, correlation=tau,
-        bias_covariance=out.get("bias_covariance", np.zeros_like(out["covariance"])))
+        bias_covariance=out.get("bias_covariance", np.zeros_like(out["covariance"])),
+        seconds=dict(zip(("search", "loose solves", "polish", "sigmas"),
+                         np.diff(clock + [time.perf_counter()]).tolist())))
+
+
+def _thinned_problem(points, wall, bounces, o, problem):
+    """The loose solves' problem: ``problem`` on ``o.loose_points`` of the points (evenly
+    thinned), its coverage weight scaled with them so the two kinds of rows keep their
+    balance; ``problem`` itself where there are no more points than that (or 0)."""
+    if not o.loose_points or len(points) <= o.loose_points:
+        return problem
+    few = points[np.linspace(0, len(points) - 1, o.loose_points).round().astype(int)]
+    return make_problem(few, wall, bounces, o.samples, float(problem.robust_scale),
+                        o.coverage_weight * o.loose_points / len(points), o.frame_sigma,
+                        shadowed=bool(o.shadows))
+
+
+def _light_verdict(params, sigma):
+    """(converged, message) of a converged fit's light: refused where it converges or
+    where the ridges do not pin it (``MAX_LIGHT_SPREAD``)."""
+    q, sq = float(params.inverse_distance), float(sigma.inverse_distance)
+    if q < -3 * sq:
+        # No lamp or sun sends converging light; within its sigma of 0 it is parallel light.
+        return False, (f"the fitted light converges (inverse_distance {q:.4f} +- {sq:.4f} "
+                       "< 0): no lamp or sun fits the ridges")
+    spread = light_spread(q, sq, float(sigma.from_angle))
+    if spread > MAX_LIGHT_SPREAD:
+        return False, (f"the ridges do not pin the light: its direction is uncertain by "
+                       f"{np.degrees(spread):.0f} deg (from_deg +- "
+                       f"{np.degrees(float(sigma.from_angle)):.1f}, inverse_distance "
+                       f"{q:.3f} +- {sq:.3f})")
+    return True, ""
+
+
+# The most a light's direction (``light_spread``) may be uncertain, rad, for the fit to
+# count as an answer: beyond it the sigmas span lamps inside, outside and the sun alike
+# (population scene 7777-1: ten ridge points, inverse_distance 0 +- 3.4, from_deg
+# +- 62 deg), and a number would only look like one.
+MAX_LIGHT_SPREAD = np.radians(10.0)
+
+
+def light_spread(q: float, sigma_q: float, sigma_angle: float) -> float:
+    """The 1-sigma uncertainty (rad) of the light's direction as a point of the projective
+    plane: the unit vector (cos a, sin a, q) / sqrt(1 + q^2) (q the inverse distance in
+    mean radii, a the from angle) moves by sigma_q / (1 + q^2) along q and by
+    sigma_angle / sqrt(1 + q^2) along a. One measure for every kind of light: a sun
+    (q = 0) and a lamp over the centre (q large, its azimuth free) alike."""
+    return float(np.hypot(sigma_q / (1 + q * q), sigma_angle / np.sqrt(1 + q * q)))
 
 
 def _with_ridge_bias(out, bias):

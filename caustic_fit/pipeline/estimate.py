@@ -8,6 +8,7 @@ Data flow: linear luminance (``photo.image``) -> outline, plane map and ridge po
 
 import dataclasses
 import math
+import time
 
 import equinox as eqx
 import jax
@@ -52,6 +53,9 @@ class PhotoFit:
         fit: the ``SourceFit`` (its sigmas inflated by the residuals' correlation).
         residual_px: (P,) signed distances of the points to the fitted caustics, px.
         reflectivity: the reflectivity table or None. doc: the JSON document.
+        seconds: wall time by stage: "measure" (outline, map, ridges), the fit's
+            (``SourceFit.seconds``), "checks" (the inliers, the alternatives) and
+            "reflectivity" (with the document).
     """
 
     photo: str
@@ -63,6 +67,7 @@ class PhotoFit:
     residual_px: np.ndarray
     reflectivity: dict | None
     doc: dict
+    seconds: dict = dataclasses.field(default_factory=dict)
 
     @property
     def outline(self):
@@ -89,7 +94,7 @@ def fit_options(settings, wall, scale_px=None):
         frame_sigma=(fr.shift_sigma, math.radians(fr.rotation_sigma_deg), fr.scale_sigma),
         azimuths=st.azimuths, inverse_distances=st.inverse_distances, keep=st.keep,
         score_scale=st.score_scale, score_coverage=st.score_coverage_weight,
-        rtol=so.rtol, atol=so.atol, max_steps=so.max_steps,
+        rtol=so.rtol, atol=so.atol, max_steps=so.max_steps, loose_points=so.loose_points,
         shadows=shadow_grid(*s.shadow_range) if s.shadow_range else (),
         ridge_bias=settings.extraction.bias_sigma_px / scale_px if scale_px else 0.0)
 
@@ -122,7 +127,9 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
             on the best-fitting caustic.
     """
     bounces = settings.model.bounces if bounces is None else int(bounces)
+    started = time.perf_counter()
     m = measure(lum, wall, settings, outline, similarity, camera)
+    measured = time.perf_counter()
     scale = px_per_unit(m.plane_map)
     res = fit_source(m.points, wall, bounces, fit_options(settings, wall, scale))
     d = res.distances * scale
@@ -135,11 +142,15 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
     tau = res.correlation
     res = ambiguity_checked(res, tau)
     refl = None
+    fitted = time.perf_counter()
     if reflectivity and settings.reflectivity.enabled:
         refl = reflectivity_doc(lum, m, wall, res, bounces)
     doc = photo_doc(photo, m, wall, res, bounces, d, inlier, tau, refl)
     doc["light_3d"] = finite_or_null(light_3d_doc(res, wall, rim_height, inlier))
-    return PhotoFit(str(photo), lum, m, wall, bounces, res, d, refl, doc)
+    seconds = {"measure": measured - started, **res.seconds,
+               "checks": fitted - measured - sum(res.seconds.values()),
+               "reflectivity": time.perf_counter() - fitted}
+    return PhotoFit(str(photo), lum, m, wall, bounces, res, d, refl, doc, seconds)
 
 
 def photo_doc(photo, m, wall, res, bounces, d, inlier, tau, refl):

@@ -72,21 +72,34 @@ def trip(scene, label, settings, seed=None, rays=None, photo=None, keep=False, *
         as ``one``.
     """
     started = time.perf_counter()
+    lum, seed = rendered_photo(scene, seed, rays, photo, camera)
+    row = {"scene": label, "seed": seed, "truth": truth_of(scene),
+           "render_s": time.perf_counter() - started}
+    return estimated(row, lum, scene, settings, keep, name=name or label, camera=camera)
+
+
+def rendered_photo(scene, seed=None, rays=None, photo=None, camera=None):
+    """Render ``scene`` and read it back as a user's photo: (linear luminance, the render's
+    seed). ``photo``: where to write the file (default a temporary one, removed)."""
     shot = render(scene, rays=rays, seed=seed)
-    rendered = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         file = Path(photo) if photo is not None else Path(tmp) / "render.png"
         write_image(file, shot.image, scene)
-        lum = read_photo(file, gamma=scene.sensor["gamma"], camera=camera)
-    row = {"scene": label, "seed": shot.seed, "truth": truth_of(scene),
-           "render_s": rendered - started}
+        return read_photo(file, gamma=scene.sensor["gamma"], camera=camera), shot.seed
+
+
+def estimated(row, lum, scene, settings, keep=False, *, name, camera=None):
+    """``row`` (scene, seed, truth) completed with estimate-source's answer on ``lum`` and
+    its error against the truth, timed in "fit_s" (as ``trip``)."""
+    started = time.perf_counter()
     try:
-        pf = estimate_photo(lum, scene.wall, settings, scene.bounces, photo=name or label,
+        pf = estimate_photo(lum, scene.wall, settings, scene.bounces, photo=name,
                             camera=camera, rim_height=scene.wall_height)
     except (RunError, InputError) as err:
         row.update(converged=False, error=str(err))
         return (row, None) if keep else row
-    row["fit_s"] = time.perf_counter() - rendered
+    row["fit_s"] = time.perf_counter() - started
+    row["stage_s"] = pf.seconds
     doc = pf.doc
     row.update(converged=doc["fit"]["converged"], message=doc["fit"]["message"],
                source=doc["source"], reflectivity=doc["reflectivity"],

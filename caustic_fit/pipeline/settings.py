@@ -58,6 +58,7 @@ RANGES = {
     "solver.rtol": Range(0, above=True),
     "solver.atol": Range(0, above=True),
     "solver.max_steps": Range(1, limit=100_000),
+    "solver.loose_points": Range(0, limit=1_000_000),
     "robust.scale": Range(0, above=True),
     "robust.coverage_weight": Range(0),
     "robust.polish_scale": Range(0),
@@ -102,11 +103,13 @@ class Starts:
 
 @dataclasses.dataclass(frozen=True)
 class Solver:
-    """Levenberg-Marquardt's tolerances and step limit."""
+    """Levenberg-Marquardt's tolerances and step limit, and the points the loose solves
+    from the starts use (0: all)."""
 
     rtol: float
     atol: float
     max_steps: int
+    loose_points: int
 
 
 @dataclasses.dataclass(frozen=True)
