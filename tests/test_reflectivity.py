@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from caustic_fit import render
+from caustic_fit.fit import reflectivity
 from caustic_fit.fit.reflectivity import (
     ReflectivityOptions,
     estimate_reflectivity,
@@ -148,3 +149,24 @@ def test_a_second_order_brighter_than_any_wall_allows_gives_no_number():
     no_nan(out)
     assert out.value is None and out.sigma is None
     assert "> 1, which no wall reflects" in out.reason
+
+
+@pytest.mark.parametrize("r", [0.4, 0.8])
+def test_a_lamp_height_the_orders_do_not_tell_stays_finite(r):
+    # Orders 2 and 3 of a lamp far outside (paths of 3.4 m, as on population scene
+    # 2026-14), 10^7 mm high: there w(ell; H) = ell / H^2 (1 + O(ell^2 / H^2)), so H only
+    # scales what c already scales and the rss is flat in it. Started, as the jackknife
+    # starts, at the height range's end, the search must stay there instead of stepping
+    # exp(log H) out of range (it raised OverflowError), and r still comes out. The
+    # amplitudes carry 5% noise, as the scene's did (z ~ 25 a point), at unit error: over
+    # 186 points r is known to ~2%, so within 5%.
+    rng = np.random.default_rng(5)
+    k = np.repeat([2, 3], [108, 78])
+    f = rng.uniform(0.5, 2.0, k.size)
+    ell = rng.uniform(3415.0, 3465.0, k.size)
+    B = r ** k * f * lamp_weight(ell, 1e7)
+    B = 30 * B / B.mean() * (1 + rng.normal(0, 0.05, k.size))
+    start = (math.log(r) - 0.5, math.log(100 * np.median(ell)))
+    got, height, _, rss, _ = reflectivity._fit(B, np.ones(k.size), k, f, ell, parallel=False,
+                                               start=start)
+    assert got == pytest.approx(r, rel=0.05) and np.isfinite(height) and np.isfinite(rss)

@@ -796,6 +796,11 @@ class _FitSetup:
     min_points: int
 
 
+# log r is searched within r 1e-3 to 10: a solver's step may try anything, and exp of it
+# must stay finite (an estimate above 1 is refused later, with its reason)
+LOG_R_RANGE = (math.log(1e-3), math.log(10.0))
+
+
 def _bounce_model(logr, logH, k, f, ell, parallel):
     """The amplitudes r^k f w(ell; H) up to the common factor c (w = 1 for the sun)."""
     m = np.exp(k * logr) * f
@@ -812,13 +817,18 @@ def _profiled_rss(x, B, wgt, k, f, ell, parallel):
     return float(np.sum(wgt * (B - c * m) ** 2)), c
 
 
-def _weighted_residuals(x, cost):
+def _weighted_residuals(x, cost, log_h_range):
     """The weighted residuals sqrt(wgt) (B - c m) of ``cost`` (a ``_profiled_rss``
-    partial) at x = (log r, log H), c profiled out."""
+    partial) at x = (log r, log H), c profiled out; log H held within ``log_h_range``
+    (beyond it H has no say) and log r within that of r 1e-3 to 10 (a step of the solver
+    may try anything, and exp of it must stay finite)."""
     a = cost.keywords
+    x = (float(np.clip(x[0], LOG_R_RANGE[0], LOG_R_RANGE[1])),
+         float(np.clip(x[1], *log_h_range)))
     m = _bounce_model(x[0], x[1], a["k"], a["f"], a["ell"], a["parallel"])
     c = cost(x)[1]
     return np.sqrt(a["wgt"]) * (a["B"] - c * m)
+
 
 
 def _grid_start(B, wgt, k, f, ell, parallel, scale):
@@ -835,16 +845,23 @@ def _grid_start(B, wgt, k, f, ell, parallel, scale):
 
 
 def _rss_of_log_r(log_r, cost, log_h):
-    """``cost``'s rss at log r with log H held at ``log_h``."""
+    """``cost``'s rss at log r with log H held at ``log_h`` (inf beyond ``LOG_R_RANGE``,
+    where exp of it need not stay finite)."""
+    if not LOG_R_RANGE[0] - 1 <= log_r <= LOG_R_RANGE[1] + 1:
+        return np.inf
     return cost((log_r, log_h))[0]
 
 
 def _best_log_r(cost, log_h, start):
     """The log r that minimises ``cost`` with log H held at ``log_h``: Brent's method from
     a bracket about ``start`` (a one-dimensional search takes a few tens of evaluations
-    where a Nelder-Mead simplex took a few hundred)."""
-    res = minimize_scalar(_rss_of_log_r, bracket=(start - 0.05, start + 0.05), args=(cost, log_h),
-                          method="brent", options=dict(xtol=1e-8))
+    where a Nelder-Mead simplex took a few hundred), kept within ``LOG_R_RANGE``."""
+    res = minimize_scalar(_rss_of_log_r, bracket=(start - 0.05, start + 0.05),
+                          args=(cost, log_h), method="brent", options=dict(xtol=1e-8))
+    if not (np.isfinite(res.x) and LOG_R_RANGE[0] <= res.x <= LOG_R_RANGE[1]):
+        # the bracket ran off (a cost that keeps falling): the bounded search instead
+        res = minimize_scalar(_rss_of_log_r, bounds=LOG_R_RANGE, args=(cost, log_h),
+                              method="bounded", options=dict(xatol=1e-8))
     return float(res.x)
 
 
@@ -866,11 +883,11 @@ def _fit(B, err, k, f, ell, parallel, start=None, height=None):
     else:
         # Levenberg-Marquardt on the weighted residuals, c profiled out (variable
         # projection): a few tens of evaluations where a Nelder-Mead simplex took hundreds
+        # H is kept within the searched range: outside it, H has no say (it cancels)
+        log_h_range = (math.log(scale * 0.01), math.log(scale * 100))
         res = least_squares(_weighted_residuals, np.asarray(start, float), method="lm",
-                            args=(cost,), xtol=1e-10, ftol=1e-12)
-        # keep H within the searched range: outside it, H has no say (it cancels)
-        x = (float(res.x[0]),
-             float(np.clip(res.x[1], math.log(scale * 0.01), math.log(scale * 100))))
+                            args=(cost, log_h_range), xtol=1e-10, ftol=1e-12)
+        x = (float(np.clip(res.x[0], *LOG_R_RANGE)), float(np.clip(res.x[1], *log_h_range)))
     rss, c = cost(x)
     return math.exp(x[0]), (None if parallel else math.exp(x[1])), c, rss, x
 
