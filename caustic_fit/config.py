@@ -6,6 +6,8 @@ any array. The fits refuse to run in float32 (``require_x64``): their tolerances
 model's 1e-9 R agreement are float64 figures.
 """
 
+import ctypes
+import gc
 import os
 from pathlib import Path
 
@@ -14,7 +16,7 @@ import jax
 from caustic_fit.errors import InputError
 
 __all__ = ["MAX_CPU_DEVICES", "NO_LIMITS", "cache_dir", "configure", "over_limit",
-           "require_x64"]
+           "release_compiled", "require_x64"]
 
 MAX_CPU_DEVICES = 8
 NO_LIMITS = "CAUSTIC_FIT_NO_LIMITS"  # set to 1: the size limits (samples, bounces, rays) lift
@@ -113,3 +115,21 @@ def require_x64(what):
     if not jax.config.jax_enable_x64:
         raise RuntimeError(f"{what} needs float64: call caustic_fit.configure() before "
                            "making any JAX array")
+
+
+def release_compiled():
+    """Drop the compiled programs JAX holds in memory and give the freed memory back to the
+    system (glibc's malloc_trim, where there is one); the next call of a function loads
+    its executable from the compilation cache again (about a second).
+
+    For a run over scenes of many kinds (``pipeline.population``): each wall kind, bounce
+    count and point count compiles programs of its own, a lobed wall's take gigabytes, and
+    held all at once they ran a 30-scene population out of this machine's 24 GiB (with
+    this after each scene, 0.4 GB stay between scenes).
+    """
+    jax.clear_caches()
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: the memory stays with the process
+        pass

@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 
+from caustic_fit.config import release_compiled
 from caustic_fit.photo.calibration import Camera
 from caustic_fit.pipeline.roundtrip import angle_error, trip
 from caustic_fit.render import camera_matrix, parse_scene
@@ -212,6 +213,7 @@ def run_population(n: int, seed: int, settings, done=None) -> list[dict]:
                      "inlier_fraction": (row["inliers"] / row["points"]
                                          if row.get("points") else None),
                      "light_3d": light_error(row)})
+        release_compiled()  # scenes of many kinds: their programs would pile up
         if done is not None:
             done(name)
     return rows
