@@ -2,8 +2,8 @@
 
 Renders the 18 scenes of model/scenes/roundtrip/ once each and runs estimate-source on
 every render with two settings, alternating which goes first: the loose solves from the
-starts on all ridge points (``[solver] loose_points = 0``, the code path before issue
-15's change) and on 256 of them (the packaged default). One photo is run through both
+starts on all ridge points (``[solver] loose_points = 0``, the packaged default) and on
+256 of them (``loose_points = 256``). One photo is run through both
 first and not counted (compiling). Prints each photo's seconds and error with both, then
 per setting bench_roundtrip's accuracy summary and the median seconds of each stage
 (``PhotoFit.seconds``), and the ratio of the two settings' median seconds a photo
@@ -39,7 +39,8 @@ def main():
     base = pipeline.load_settings("roundtrip")
     variants = {"loose solves on all points": dataclasses.replace(
                     base, solver=dataclasses.replace(base.solver, loose_points=0)),
-                f"loose solves on {base.solver.loose_points} points": base}
+                "loose solves on 256 points": dataclasses.replace(
+                    base, solver=dataclasses.replace(base.solver, loose_points=256))}
     paths = sorted((specs.data_dir("model") / "scenes" / "roundtrip").glob("*.toml"))
     print(f"{'scene':<12} " + "  ".join(f"{n[:31]:<31}" for n in variants))
     rows = {k: [] for k in variants}

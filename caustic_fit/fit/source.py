@@ -35,7 +35,6 @@ from caustic_fit.fit.residuals import (
     make_problem,
     nearest_orders,
     noise_scale,
-    point_distances,
     residuals,
     shadow_costs,
 )
@@ -214,7 +213,7 @@ class SourceFitOptions:
     score_scale: float = 0.05
     score_coverage: float = 1.0
     score_points: int = 256
-    loose_points: int = 256
+    loose_points: int = 0
     rtol: float = 1e-6
     atol: float = 1e-8
     max_steps: int = 200
@@ -315,9 +314,6 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     best = int(np.argmin(cost))
     first = solved[best]
     clock.append(time.perf_counter())
-    if rough is not problem:
-        first = dict(first, noise=noise_scale(first["value"], problem),
-                     distances=point_distances(first["value"], problem))
     # Second pass: the priors weighted by the residual scale the data show.
     radius = float(wall.mean_radius())
     noise = max(float(first["noise"]), 1e-9 * radius)
@@ -325,7 +321,9 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     if o.polish_scale:
         # Ridge points of what the model does not draw (another order, a shadow's edge)
         # lie a few px off: within the search's Cauchy scale they still pull the light.
-        d = np.asarray(first["distances"])[: len(points)]
+        # (the loose solve's points: a few hundred tell the spread as well as all do, and
+        # a function of its own on all of them would be one more program to load)
+        d = np.asarray(first["distances"])[: int(np.sum(np.asarray(rough.weight) > 0))]
         spread = 1.4826 * float(np.median(np.abs(d)))
         c = min(float(problem.robust_scale), max(o.polish_scale * spread, 1e-9 * radius))
         problem = eqx.tree_at(lambda p: p.robust_scale, problem, jnp.asarray(c))
@@ -391,8 +389,11 @@ def _light_verdict(params, sigma):
                        "< 0): no lamp or sun fits the ridges")
     spread = light_spread(q, sq, float(sigma.from_angle))
     if spread > MAX_LIGHT_SPREAD:
+        # (the first-order spread runs past 90 deg where the sigmas are huge: it is then
+        # no angle any more, only "unpinned")
+        by = f"{np.degrees(spread):.0f} deg" if spread < np.pi / 2 else "more than 90 deg"
         return False, (f"the ridges do not pin the light: its direction is uncertain by "
-                       f"{np.degrees(spread):.0f} deg (from_deg +- "
+                       f"{by} (from_deg +- "
                        f"{np.degrees(float(sigma.from_angle)):.1f}, inverse_distance "
                        f"{q:.3f} +- {sq:.3f})")
     return True, ""
