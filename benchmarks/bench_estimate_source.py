@@ -6,7 +6,8 @@ included), then with the cache the first run filled (warm: a new process, as a u
 second call). Prints each stage's wall time and the total (targets: <= 20 s cold,
 <= 3 s warm), and then, in another fresh process, how long loading each of the kept
 traces' executables from the compilation cache takes (XLA deserializing it: a warm run
-pays this once per function).
+pays this once per function). Usage: python benchmarks/bench_estimate_source.py
+[--loose-points N] (the fit's [solver] loose_points; 0, the default, is all points).
 """
 
 import json
@@ -17,7 +18,7 @@ import tempfile
 from pathlib import Path
 
 CHILD = r"""
-import json, sys, time
+import dataclasses, json, sys, time
 t0 = time.perf_counter()
 import caustic_fit
 from caustic_fit import pipeline, specs
@@ -27,6 +28,8 @@ from caustic_fit.pipeline.estimate import fit_options, reflectivity_doc
 caustic_fit.configure()
 t1 = time.perf_counter()
 settings = pipeline.load_settings("estimate-source")
+settings = dataclasses.replace(settings, solver=dataclasses.replace(
+    settings.solver, loose_points=int(sys.argv[2])))
 wall = specs.wall_from_spec("circle:radius=40")
 lum = read_photo(sys.argv[1], gamma=2.2)
 t2 = time.perf_counter()
@@ -59,9 +62,15 @@ print(json.dumps(sorted(out, reverse=True)))
 
 
 def main():
+    import argparse
+
     import caustic_fit
     from caustic_fit import render
 
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--loose-points", type=int, default=0,
+                    help="[solver] loose_points of the fit (0, the default: all points)")
+    args = ap.parse_args()
     caustic_fit.configure()  # the render of the photo is float64 as everywhere else
 
     scene = render.load_scene(render.scene_path("demo"))
@@ -70,8 +79,9 @@ def main():
         render.write_image(photo, render.render(scene).image, scene)
         env = dict(os.environ, CAUSTIC_FIT_CACHE=str(Path(tmp) / "cache"))
         for label in ("cold", "warm", "warm"):
-            out = subprocess.run([sys.executable, "-c", CHILD, str(photo)], env=env,
-                                 capture_output=True, text=True, check=True).stdout
+            child = [sys.executable, "-c", CHILD, str(photo), str(args.loose_points)]
+            out = subprocess.run(child, env=env, capture_output=True, text=True,
+                                 check=True).stdout
             t = json.loads(out.strip().splitlines()[-1])
             stages = ", ".join(f"{k} {t[k]:.2f} s" for k in
                                ("import", "read", "outline+ridges", "fit", "reflectivity"))

@@ -124,8 +124,8 @@ def release_compiled():
 
     For a run over scenes of many kinds (``pipeline.population``): each wall kind, bounce
     count and point count compiles programs of its own, a lobed wall's take gigabytes, and
-    held all at once they ran a 30-scene population out of this machine's 24 GiB (with
-    this after each scene, 0.4 GB stay between scenes).
+    held all at once they ran a 30-scene population out of this machine's 24 GiB
+    (``benchmarks/bench_population_memory.py`` prints what stays between scenes).
     """
     jax.clear_caches()
     gc.collect()

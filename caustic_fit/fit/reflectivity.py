@@ -801,34 +801,33 @@ class _FitSetup:
 LOG_R_RANGE = (math.log(1e-3), math.log(10.0))
 
 
-def _bounce_model(logr, logH, k, f, ell, parallel):
-    """The amplitudes r^k f w(ell; H) up to the common factor c (w = 1 for the sun)."""
+def _profiled_model(logr, logH, B, wgt, k, f, ell, parallel):
+    """The amplitudes m = r^k f w(ell; H) (w = 1 for the sun) and the common factor c that
+    fits B = c m best in weighted least squares. logr and logH broadcast against each
+    other (a grid of them) before the points' axis, which comes last: (m (..., P),
+    c (...))."""
     m = np.exp(k * logr) * f
     if not parallel:
-        m = m * lamp_weight(ell, math.exp(logH))
-    return m
+        m = m * lamp_weight(ell, np.exp(logH))
+    c = np.sum(wgt * B * m, -1) / np.maximum(np.sum(wgt * m * m, -1), 1e-300)
+    return m, c
 
 
 def _profiled_rss(x, B, wgt, k, f, ell, parallel):
     """The weighted rss of B = c r^k f w(ell; H) at x = (log r, log H), c profiled out.
     Returns (rss, c)."""
-    m = _bounce_model(x[0], 0.0 if parallel else x[1], k, f, ell, parallel)
-    c = np.sum(wgt * B * m) / max(np.sum(wgt * m * m), 1e-300)
-    return float(np.sum(wgt * (B - c * m) ** 2)), c
+    m, c = _profiled_model(x[0], 0.0 if parallel else x[1], B, wgt, k, f, ell, parallel)
+    return float(np.sum(wgt * (B - c * m) ** 2)), float(c)
 
 
 def _weighted_residuals(x, cost, log_h_range):
     """The weighted residuals sqrt(wgt) (B - c m) of ``cost`` (a ``_profiled_rss``
     partial) at x = (log r, log H), c profiled out; log H held within ``log_h_range``
-    (beyond it H has no say) and log r within that of r 1e-3 to 10 (a step of the solver
-    may try anything, and exp of it must stay finite)."""
+    (beyond it H has no say) and log r within ``LOG_R_RANGE``."""
     a = cost.keywords
-    x = (float(np.clip(x[0], LOG_R_RANGE[0], LOG_R_RANGE[1])),
-         float(np.clip(x[1], *log_h_range)))
-    m = _bounce_model(x[0], x[1], a["k"], a["f"], a["ell"], a["parallel"])
-    c = cost(x)[1]
+    m, c = _profiled_model(float(np.clip(x[0], *LOG_R_RANGE)), float(np.clip(x[1], *log_h_range)),
+                           **a)
     return np.sqrt(a["wgt"]) * (a["B"] - c * m)
-
 
 
 def _grid_start(B, wgt, k, f, ell, parallel, scale):
@@ -836,9 +835,7 @@ def _grid_start(B, wgt, k, f, ell, parallel, scale):
     the sun), c profiled out, in one array expression."""
     lr = np.log(np.linspace(0.05, 1.3, 26))
     lh = np.zeros(1) if parallel else np.log(scale * np.geomspace(0.02, 50, 41))
-    w = np.ones((1, len(ell))) if parallel else lamp_weight(ell[None], np.exp(lh)[:, None])
-    m = np.exp(np.multiply.outer(lr, k))[:, None, :] * f * w[None]  # (r, H, points)
-    c = np.sum(wgt * B * m, -1) / np.maximum(np.sum(wgt * m * m, -1), 1e-300)
+    m, c = _profiled_model(lr[:, None, None], lh[None, :, None], B, wgt, k, f, ell, parallel)
     rss = np.sum(wgt * (B - c[..., None] * m) ** 2, -1)
     i, j = np.unravel_index(np.argmin(rss), rss.shape)
     return float(lr[i]), float(lh[j])

@@ -373,10 +373,17 @@ def _thinned_problem(points, wall, bounces, o, problem):
     balance; ``problem`` itself where there are no more points than that (or 0)."""
     if not o.loose_points or len(points) <= o.loose_points:
         return problem
-    few = points[np.linspace(0, len(points) - 1, o.loose_points).round().astype(int)]
-    return make_problem(few, wall, bounces, o.samples, float(problem.robust_scale),
+    return make_problem(_evenly_thinned(points, o.loose_points), wall, bounces, o.samples,
+                        float(problem.robust_scale),
                         o.coverage_weight * o.loose_points / len(points), o.frame_sigma,
                         shadowed=bool(o.shadows))
+
+
+def _evenly_thinned(points, n):
+    """At most ``n`` of ``points`` (P, 2), evenly spaced along their order."""
+    if len(points) <= n:
+        return points
+    return points[np.linspace(0, len(points) - 1, n).round().astype(int)]
 
 
 def _light_verdict(params, sigma):
@@ -461,8 +468,7 @@ def _search(points, wall, bounces, o):
     # start saturates the loss and the ranking says little about the basin. A few hundred
     # points rank the basins as well as all of them, at a fraction of the cost.
     radius = float(wall.mean_radius())
-    few = points[np.linspace(0, len(points) - 1, min(len(points), o.score_points)).round()
-                 .astype(int)] if len(points) else points
+    few = _evenly_thinned(points, o.score_points)
     scoring = make_problem(few, wall, bounces, o.samples, o.score_scale * radius,
                            o.score_coverage * _per_sample(o), o.frame_sigma,
                            noise=0.003 * radius, shadowed=bool(o.shadows))
