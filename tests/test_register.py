@@ -8,8 +8,9 @@ from caustic_fit import render
 from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.image import to_luminance
 from caustic_fit.photo.outline import find_outlines
-from caustic_fit.photo.plane import plane_map
+from caustic_fit.photo.plane import footprint_ellipse, plane_map
 from caustic_fit.photo.register import register_wall
+from caustic_fit.pipeline import population
 from caustic_fit.pipeline.measure import photo_ridges
 from caustic_fit.truth import map_error
 
@@ -72,3 +73,26 @@ def test_register_refuses_a_photo_without_the_wall():
     scene = lobed_scene(0.0, 0.0, 0.2)
     lum = np.random.default_rng(0).normal(0.2, 0.01, (600, 600)).astype(np.float32)
     assert register_wall(lum, scene.wall, ImageEllipse.make((300, 300), (240, 240), 0)) is None
+
+
+def test_register_holds_a_wall_whose_floor_is_half_lit():
+    """Population scene 7777-6: a lamp outside lights the far part of the floor above the
+    near rim's shadow, so the floor's edge turns polarity along a third of the wall; the
+    median score of the coarse search ranked a placement 10 px off first (the true one
+    fifth), and the photo was refused (as this render, with 2 M rays, was: three other
+    seeds the old search held). The fine level's distinct placements, each refined, find
+    it: the centre within 0.5 px and the scale within 0.3%; the turn,
+    which only lobes of 2-3% of R show along the two thirds of the curve that hold an
+    edge, to about 0.3 deg (0.9-1.1 px at the rim over three renders), which the source
+    fit's frame correction takes up (its prior sigma is 0.3 deg): the map within 1.5 px."""
+    tables, _ = population.draw_scene(7777, 6)
+    scene = render.parse_scene({**tables, "render": {"rays": 2_000_000, "seed": 2}})
+    lum = to_luminance(render.render(scene).image, gamma=scene.sensor["gamma"])
+    _, _, a, b, _ = footprint_ellipse(scene.wall)
+    ell, _ = find_outlines(lum, cavity_aspect=b / a)
+    reg = register_wall(lum, scene.wall, ell)
+    assert reg is not None
+    H, cam = reg.plane_map.H, scene.camera
+    assert np.hypot(*(H[:2, 2] - np.asarray(cam.center))) <= 0.5
+    assert abs(np.hypot(*H[:2, 0]) / float(cam.scale) - 1) <= 3e-3
+    assert map_error(reg.plane_map, scene) <= 1.5

@@ -59,6 +59,7 @@ _STARTS = 6  # the best turns of the grid refined
 _APART = math.radians(10.0)  # how far apart they are at least
 _CONTRAST = 3.0  # the best curve's edge over the gradient's noise, at least
 _CAP_PX = 1.5  # px: an edge this near the curve holds it; farther ones cost this much
+_PLACEMENTS = 3  # distinct placements of the curve refined
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,12 +115,18 @@ def _scores(grad, x, n, scales, shifts, turns=_TURNS):
     FR = _F @ np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (T, 2, 2)
     xr = np.einsum("tij,nj->tni", FR, x)  # (T, N, 2) turned curve, unit scale
     nr = np.einsum("tij,nj->tni", FR, n)
-    k = (np.asarray(scales)[:, None, None, None] * xr[None]
-         + np.asarray(shifts)[:, None, None, :]).astype(np.float32)  # (C, T, N, 2)
-    u, v = k[..., 0].reshape(-1, x.shape[0]), k[..., 1].reshape(-1, x.shape[0])
-    mu, mv = (cv2.remap(g, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-              .reshape(k.shape[:3]) for g in grad)
-    return np.median(mu * nr[None, ..., 0] + mv * nr[None, ..., 1], axis=2)
+    scales, shifts = np.asarray(scales, float), np.asarray(shifts, float)
+    out = []
+    # cv2.remap takes maps of fewer than 2^15 rows: the placements go in batches
+    batch = max(1, 32000 // len(turns))
+    for i in range(0, len(scales), batch):
+        k = (scales[i:i + batch, None, None, None] * xr[None]
+             + shifts[i:i + batch, None, None, :]).astype(np.float32)
+        u, v = k[..., 0].reshape(-1, x.shape[0]), k[..., 1].reshape(-1, x.shape[0])
+        mu, mv = (cv2.remap(g, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+                  .reshape(k.shape[:3]) for g in grad)
+        out.append(np.median(mu * nr[None, ..., 0] + mv * nr[None, ..., 1], axis=2))
+    return np.concatenate(out)
 
 
 def _size_peaks(score):
@@ -171,6 +178,41 @@ def _refine(lum, x, n, scale, turn, shift, halves, polarity):
     return scale, turn, shift, keep, res
 
 
+def _cost(f):
+    """A refined fit's mean squared edge distance, a normal without an edge near the
+    curve counted at the cap."""
+    return np.mean(np.where(f[3], np.minimum(f[4] ** 2, _CAP_PX ** 2), _CAP_PX ** 2))
+
+
+def _distinct_placements(combos, score, apart):
+    """The ``_PLACEMENTS`` best (scale, centre) of ``combos`` by ``score`` (C,), best
+    first, none of one scale within ``apart`` px of a better one's centre."""
+    out = []
+    for j in np.argsort(-score):
+        s, c = combos[j]
+        if all(s != t or np.hypot(*(c - d)) > apart for t, d in out):
+            out.append(combos[j])
+        if len(out) == _PLACEMENTS:
+            break
+    return out
+
+
+def _edge_fits(lum, x, n, scale, centre, signed, size):
+    """The refined fits (``_refine``) of each edge of the wall's shape about one
+    placement: for each maximum of ``signed`` (the sizes' scores by turn, (len(_SIZES),
+    T)), the best of its best turns."""
+    fits = []
+    for i in _size_peaks(np.abs(signed).max(axis=1)):
+        polarity = int(np.sign(signed[i][np.argmax(np.abs(signed[i]))]))
+        starts = [_refine(lum, x, n, scale * _SIZES[i], t, centre,
+                          (max(3.0, 0.012 * size), 3.0, 3.0, 3.0), polarity)
+                  for t in _best_turns(np.abs(signed[i]))]
+        starts = [f for f in starts if f is not None]
+        if starts:
+            fits.append(min(starts, key=_cost))
+    return fits
+
+
 def register_wall(lum, wall, ellipse):
     """The similarity map that lays ``wall``'s curve onto the edges of a top-down photo.
 
@@ -198,34 +240,30 @@ def register_wall(lum, wall, ellipse):
     size = scale * radius
     # The found ellipse's centre and size may be several percent off a lobed wall's
     # (scene 2026-17: 7 px of 142), enough to spoil the turn's grid: the turns are
-    # searched over shifts and sizes too, coarse to fine.
+    # searched over shifts and sizes too, coarse to fine. The median score can rank a
+    # wrong placement first where part of the edge turns polarity (a lit floor under a
+    # rim's shadow, scene 7777-6: 10 px off, the true one fifth), so the fine level keeps
+    # ``_PLACEMENTS`` distinct placements, and the refinement's edges choose among them.
+    placements = [(scale, centre)]
     for blur, shift_grid, sizes in _LEVELS:
         grad = _across(lum, max(1.0, blur * size))
         g = size * shift_grid
         shifts = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
-        combos = [(scale * k, centre + d) for k in sizes for d in shifts]
+        combos = [(s * k, c + d) for s, c in placements for k in sizes for d in shifts]
         score = np.abs(_scores(grad, x, n, [c[0] for c in combos], [c[1] for c in combos]))
-        scale, centre = combos[int(np.argmax(score.max(axis=1)))]
+        placements = _distinct_placements(combos, score.max(axis=1), 2.5 * (g[1] - g[0]))
     grad = _across(lum, max(1.0, 0.01 * size))
-    signed = _scores(grad, x, n, scale * _SIZES, np.broadcast_to(centre, (len(_SIZES), 2)))
+    noise = 1.4826 * np.median(np.abs(grad[0] - np.median(grad[0])))
+    fits, contrast = [], 0.0
+    for scale, centre in placements:
+        signed = _scores(grad, x, n, scale * _SIZES, np.broadcast_to(centre, (len(_SIZES), 2)))
+        contrast = max(contrast, float(np.abs(signed).max()))
+        fits += _edge_fits(lum, xf, nf, scale, centre, signed, size)
     # An edge along the curve stands far above the gradient's noise (10-90 times on the
     # renders of tests/test_register.py and the population's lobed walls; a noise image
     # gives 0.3-0.6).
-    noise = 1.4826 * np.median(np.abs(grad[0] - np.median(grad[0])))
-    if not np.abs(signed).max() > _CONTRAST * noise:
+    if not contrast > _CONTRAST * noise:
         return None
-    # a normal without an edge near the curve counts as one at the cap
-    cost = lambda f: np.mean(np.where(f[3], np.minimum(f[4] ** 2, _CAP_PX ** 2),  # noqa: E731
-                                      _CAP_PX ** 2))
-    fits = []
-    for i in _size_peaks(np.abs(signed).max(axis=1)):
-        polarity = int(np.sign(signed[i][np.argmax(np.abs(signed[i]))]))
-        starts = [_refine(lum, xf, nf, scale * _SIZES[i], t, centre,
-                          (max(3.0, 0.012 * size), 3.0, 3.0, 3.0), polarity)
-                  for t in _best_turns(np.abs(signed[i]))]
-        starts = [f for f in starts if f is not None]
-        if starts:
-            fits.append(min(starts, key=cost))
     share = lambda f: float(np.mean(f[3] & (np.abs(f[4]) <= _CAP_PX)))  # noqa: E731
     if not fits or max(map(share, fits)) < _HELD:
         return None
