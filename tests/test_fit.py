@@ -7,12 +7,19 @@ find the source again within 4 of its own reported sigmas (a false failure rate 
 benchmarks/bench_fit_uncertainty.py shows they are, within 15%).
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 import caustic_fit as cf
 from caustic_fit import fit
 from caustic_fit.optics.caustic import theta_grid
+from caustic_fit.photo.ellipse import ImageEllipse
+from caustic_fit.photo.plane import plane_map
+from caustic_fit.pipeline import load_settings
+from caustic_fit.pipeline.estimate import fit_options, source_position
+from caustic_fit.pipeline.measure import Measurement, outline_turn_sigma
 
 
 # The two suns: their fits land at q = -0.0008 and +0.0009 (sigma 0.013); the first is
@@ -69,3 +76,36 @@ def test_a_light_the_ridges_do_not_pin_is_refused(monkeypatch):
     monkeypatch.setattr(fit.source, "MAX_LIGHT_SPREAD", spread / 2)
     res = fit.fit_source(points, wall, bounces=1)
     assert not res.converged and "do not pin the light" in res.message
+
+
+def test_a_near_round_ellipse_walls_turned_map_is_taken_up_by_the_fit():
+    """An ellipse wall's plane map is turned as its outline's angle, which a near-round
+    outline does not pin (population scene 2026-26: b/a 0.966, 2.3 deg off, 6.6 px at the
+    wall). Points of a lamp's caustic turned by that much, 0.3 px of noise (1 unit = 1
+    px): with the frame's rotation prior alone (0.3 deg) the lamp comes out 6 sigmas off;
+    with the outline's own turn uncertainty (``outline_turn_sigma``: 0.3 px over a - b)
+    added, the fit turns the model by the caustic and the lamp is within 3 sigmas."""
+    a, b = 163.4, 157.8
+    wall = cf.Ellipse(a, b)
+    truth = np.array([30.0, 20.0])
+    clean = np.asarray(cf.caustics(wall, cf.Source.point(*truth), theta_grid(3000), 1)
+                       .points[0])
+    t = np.radians(2.3)
+    turned = clean @ np.array([[np.cos(t), np.sin(t)], [-np.sin(t), np.cos(t)]])
+    rng = np.random.default_rng(3)
+    points = turned[rng.choice(len(clean), 600, replace=False)] + rng.normal(0, 0.3, (600, 2))
+    ellipse = ImageEllipse.make((400.0, 400.0), (a, b), 0.0)
+    m = Measurement(ellipse, plane_map(ellipse, wall), None, points)
+    assert outline_turn_sigma(m, wall) == pytest.approx(0.3 / (a - b))
+    assert outline_turn_sigma(dataclasses.replace(m, plane_map=plane_map(ellipse, cf.Circle(a))),
+                              cf.Circle(a)) == 0.0
+    settings = load_settings("estimate-source")
+    z = {}
+    for name, turn in (("prior alone", 0.0), ("with the outline's", outline_turn_sigma(m, wall))):
+        res = fit.fit_source(points, wall, 1, fit_options(settings, wall, 1.0, turn))
+        xy, cov = source_position(res.params, wall, res.covariance)
+        z[name] = np.abs(xy - truth) / np.sqrt(np.diag(cov))
+        assert res.converged
+    assert z["prior alone"].max() > 4
+    assert z["with the outline's"].max() < 3
+    assert abs(np.degrees(float(res.params.rotation)) - 2.3) < 0.5

@@ -33,7 +33,7 @@ from caustic_fit.optics.wall import AbstractWall
 from caustic_fit.photo.calibration import Camera
 from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.ridges import wall_band_px
-from caustic_fit.pipeline.measure import Measurement, measure, px_per_unit
+from caustic_fit.pipeline.measure import Measurement, measure, outline_turn_sigma, px_per_unit
 from caustic_fit.pipeline.settings import Settings
 from caustic_fit.specs import wall_to_dict
 
@@ -82,16 +82,20 @@ class PhotoFit:
         return self.measurement.points
 
 
-def fit_options(settings, wall, scale_px=None):
+def fit_options(settings, wall, scale_px=None, turn_sigma=0.0):
     """The ``SourceFitOptions`` of a pipeline's ``Settings`` for ``wall``; with the plane's
     scale ``scale_px`` (px per length unit), the ridges' systematic offset
-    (``bias_sigma_px``) in its units (else none)."""
+    (``bias_sigma_px``) in its units (else none); ``turn_sigma`` (rad): the plane map's
+    own turn uncertainty (``measure.outline_turn_sigma``), added in quadrature to the
+    frame's rotation prior, so that the caustic may turn the model where the outline
+    cannot tell its turn."""
     s, st, so, r, fr = (settings.model, settings.starts, settings.solver, settings.robust,
                         settings.frame)
+    turn = math.hypot(math.radians(fr.rotation_sigma_deg), turn_sigma)
     return SourceFitOptions(
         samples=s.samples, robust_scale=r.scale * float(wall.mean_radius()),
         coverage_weight=r.coverage_weight, polish_scale=r.polish_scale,
-        frame_sigma=(fr.shift_sigma, math.radians(fr.rotation_sigma_deg), fr.scale_sigma),
+        frame_sigma=(fr.shift_sigma, turn, fr.scale_sigma),
         azimuths=st.azimuths, inverse_distances=st.inverse_distances, keep=st.keep,
         score_scale=st.score_scale, score_coverage=st.score_coverage_weight,
         rtol=so.rtol, atol=so.atol, max_steps=so.max_steps, loose_points=so.loose_points,
@@ -131,7 +135,8 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
     m = measure(lum, wall, settings, outline, similarity, camera)
     measured = time.perf_counter()
     scale = px_per_unit(m.plane_map)
-    res = fit_source(m.points, wall, bounces, fit_options(settings, wall, scale))
+    res = fit_source(m.points, wall, bounces,
+                     fit_options(settings, wall, scale, outline_turn_sigma(m, wall)))
     d = res.distances * scale
     inlier = np.abs(d) <= settings.robust.scale * float(wall.mean_radius()) * scale
     few = inlier.sum() < max(10, settings.extraction.min_inlier_fraction * len(d))

@@ -18,7 +18,8 @@ from caustic_fit.photo.register import register_wall
 from caustic_fit.photo.ridges import RidgeOptions, Ridges, extract_ridges, wall_band_px
 from caustic_fit.pipeline.settings import Settings
 
-__all__ = ["Measurement", "measure", "photo_ridges", "px_per_unit", "similarity_map"]
+__all__ = ["OUTLINE_HARMONIC_PX", "Measurement", "measure", "outline_turn_sigma", "photo_ridges",
+           "px_per_unit", "similarity_map"]
 
 
 def px_per_unit(pmap: PlaneMap) -> float:
@@ -174,3 +175,26 @@ def measure(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Setting
     if len(points) > ex.max_points:  # evenly thinned, so the fit's cost stays bounded
         keep = np.linspace(0, len(points) - 1, ex.max_points).round().astype(int)
     return Measurement(ellipse, pmap, r, points[keep])
+
+
+# px: the second harmonic that the outline's edges may carry beyond their noise (the
+# antialiasing's offset toward the darker side differs between a lit and a shadowed
+# stretch of the floor's edge). It turns a near-round ellipse by h / (a - b): on the
+# population's top-down ellipse walls (seeds 2026 and 4711, 20 scenes) the found angle's
+# error times (a - b) is 0.002-0.29 px where the outline is otherwise right (a scene
+# with b/a = 0.965 turned by 2.3 deg, 6.6 px at the wall).
+OUTLINE_HARMONIC_PX = 0.3
+
+
+def outline_turn_sigma(m: Measurement, wall: AbstractWall) -> float:
+    """The uncertainty (rad) of the plane map's turn that the outline leaves.
+
+    An ellipse wall mapped by its outline's ellipse (``plane.plane_map``) is turned as
+    the ellipse's angle, which ``OUTLINE_HARMONIC_PX`` of second harmonic in the edges
+    moves by that over (a - b) px. 0 where the turn comes from elsewhere: a circle (the
+    fit holds its rotation), a lobed wall's registered curve, a camera's homography.
+    """
+    if type(wall) is not Ellipse or m.plane_map.kind != "affine":
+        return 0.0
+    a, b = m.outline.axes
+    return OUTLINE_HARMONIC_PX / max(float(a - b), 1e-9)
