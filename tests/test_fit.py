@@ -8,6 +8,7 @@ benchmarks/bench_fit_uncertainty.py shows they are, within 15%).
 """
 
 import dataclasses
+import types
 
 import numpy as np
 import pytest
@@ -109,3 +110,13 @@ def test_a_near_round_ellipse_walls_turned_map_is_taken_up_by_the_fit():
     assert z["prior alone"].max() > 4
     assert z["with the outline's"].max() < 3
     assert abs(np.degrees(float(res.params.rotation)) - 2.3) < 0.5
+
+
+def test_a_converging_light_is_refused_with_what_to_try():
+    """Converging light (inverse_distance below 0 by more than 3 sigmas) is no lamp and no
+    sun: refused, naming the 3D window's packaged settings (a population lamp outside,
+    2026-22, refused so without the window, is right with it: docs/benchmarks.md)."""
+    light = lambda q, a: types.SimpleNamespace(inverse_distance=q, from_angle=a)  # noqa: E731
+    ok, message = fit.source._light_verdict(light(-0.15, 0.7), light(0.008, 0.005))
+    assert not ok and "converges" in message and "--pipeline light-3d" in message
+    assert fit.source._light_verdict(light(-0.01, 0.7), light(0.008, 0.005)) == (True, "")

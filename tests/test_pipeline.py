@@ -73,6 +73,7 @@ def test_a_fit_that_runs_out_of_steps_is_reported_not_converged(capsys, photo, t
                        "--bounces", 3, "--gamma", 2.2, "--pipeline", settings, "--json", out)
     assert code == 1
     assert "did not converge" in err and "maximum number of steps" in err
+    assert "raise it in a --pipeline file" in err  # what to do
     doc = json.loads(out.read_text())
     assert doc["fit"]["converged"] is False and "maximum number of steps" in doc["fit"]["message"]
 
@@ -120,6 +121,19 @@ def test_pipeline_files_are_checked(tmp_path, text, message):
     path.write_text(text)
     with pytest.raises(InputError, match=message):
         pipeline.load_settings("estimate-source", path)
+
+
+def test_a_packaged_override_is_named_as_the_refusals_name_it(tmp_path, monkeypatch):
+    """``--pipeline light-3d`` (what a converging light's refusal suggests) is the packaged
+    pipelines/light-3d.toml, from any folder; a file of that name in the folder wins."""
+    monkeypatch.chdir(tmp_path)
+    window = pipeline.load_settings("estimate-source", "light-3d")
+    assert window.model.shadow_range and window.model.samples == 720
+    assert not pipeline.load_settings("estimate-source").model.shadow_range
+    (tmp_path / "light-3d").write_text("[model]\nsamples = 400\n")
+    assert pipeline.load_settings("estimate-source", "light-3d").model.samples == 400
+    with pytest.raises(InputError, match="light-4d"):
+        pipeline.load_settings("estimate-source", "light-4d")
 
 
 @pytest.mark.parametrize("name", pipeline.PIPELINES)

@@ -47,6 +47,9 @@ def covariance_sigma(params, problem, rows, points, jacobian=False):
 def verdict(result, final, start_cost, tree):
     """(converged, message) of a solve: the solver's result, a finite end (cost and every
     leaf of ``tree``), and a cost that ended at or below the start's."""
+    if result == optx.RESULTS.nonlinear_max_steps_reached:
+        return False, (f"{optx.RESULTS[result]} (the fit's limit is [solver] max_steps: "
+                       "raise it in a --pipeline file)")
     if result != optx.RESULTS.successful:
         return False, optx.RESULTS[result]
     if not (np.isfinite(final) and all(np.all(np.isfinite(np.asarray(v)))

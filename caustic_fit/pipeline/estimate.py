@@ -143,7 +143,9 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
     if res.converged and few:
         # Ridge points that no caustic of the model passes through: edges, glints, noise.
         raise RunError(f"no caustic ridges found: only {int(inlier.sum())} of {len(d)} ridge "
-                       "points lie on the best-fitting model caustic")
+                       "points lie on the best-fitting model caustic (if the outline found "
+                       "is wrong, give it with --outline; if the photo shows other orders, "
+                       "try --bounces or --pipeline light-3d)")
     tau = res.correlation
     res = ambiguity_checked(res, tau)
     refl = None

@@ -169,7 +169,9 @@ def measure(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Setting
     if similarity and pmap.kind == "affine":
         pmap = similarity_map(ellipse, wall)
     if len(r) < 10:
-        raise RunError("no caustic ridges found inside the outline")
+        raise RunError("no caustic ridges found inside the outline (the floor shows no "
+                       "bright caustic curve; if the outline found is wrong, give it with "
+                       "--outline)")
     points = pmap.to_plane(r.points)
     keep = np.arange(len(points))
     if len(points) > ex.max_points:  # evenly thinned, so the fit's cost stays bounded

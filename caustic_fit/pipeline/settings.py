@@ -222,7 +222,9 @@ def load_settings(name: str, path: str | os.PathLike | None = None) -> Settings:
 
     Arguments:
         name: one of ``PIPELINES``.
-        path: a TOML file whose tables and keys override the defaults, or None.
+        path: a TOML file whose tables and keys override the defaults, or the name of
+            one of the packaged override files (``light-3d``: pipelines/light-3d.toml),
+            or None.
 
     Returns:
         ``Settings``.
@@ -233,6 +235,9 @@ def load_settings(name: str, path: str | os.PathLike | None = None) -> Settings:
     """
     tables = _read(data_dir("pipelines") / f"{name}.toml", f"pipelines/{name}.toml")
     if path is not None:
+        packaged = data_dir("pipelines") / f"{path}.toml"
+        if not os.path.exists(path) and str(path) not in PIPELINES and packaged.is_file():
+            path = packaged  # a packaged override by its name: what the refusals suggest
         user, where = _read(path, f"pipeline file {path}"), f"pipeline file {path}"
         for table, values in user.items():
             if table not in tables or not isinstance(values, dict):
