@@ -34,6 +34,11 @@ def summary(rows, first_compiles=True):
         dq = [abs(r["source"]["inverse_distance"] - r["truth"]["inverse_distance"]) for r in group]
         lines.append(f"{kind}: {len(group)} fitted; azimuth error max {max(da):.4f} deg (target "
                      f"<= 0.3), inverse_distance error max {max(dq):.4f} (target <= 0.02)")
+    # "fitted" counts every photo with a light in its answer, a refused one too (its
+    # errors are still worth printing): the refusals are listed apart
+    refused = [r for r in rows if not r.get("converged")]
+    lines.append(f"refused: {len(refused)}/{len(rows)}" + "".join(
+        f"; {r['scene']}: {r.get('error') or r.get('message')}" for r in refused))
     refl = [(r["truth"]["reflectivity"], r["reflectivity"]["value"], r["reflectivity"]["sigma"])
             for r in rows if r.get("reflectivity") and r["reflectivity"]["value"] is not None]
     if refl:
