@@ -118,5 +118,5 @@ def test_a_converging_light_is_refused_with_what_to_try():
     2026-22, refused so without the window, is right with it: docs/benchmarks.md)."""
     light = lambda q, a: types.SimpleNamespace(inverse_distance=q, from_angle=a)  # noqa: E731
     ok, message = fit.source._light_verdict(light(-0.15, 0.7), light(0.008, 0.005))
-    assert not ok and "converges" in message and "--pipeline light-3d" in message
+    assert not ok and "converges" in message and "settings light-3d" in message
     assert fit.source._light_verdict(light(-0.01, 0.7), light(0.008, 0.005)) == (True, "")

@@ -73,7 +73,7 @@ def test_a_fit_that_runs_out_of_steps_is_reported_not_converged(capsys, photo, t
                        "--bounces", 3, "--gamma", 2.2, "--pipeline", settings, "--json", out)
     assert code == 1
     assert "did not converge" in err and "maximum number of steps" in err
-    assert "raise it in a --pipeline file" in err  # what to do
+    assert "raise it in the pipeline settings" in err  # what to do
     doc = json.loads(out.read_text())
     assert doc["fit"]["converged"] is False and "maximum number of steps" in doc["fit"]["message"]
 
@@ -100,6 +100,7 @@ def test_a_photo_with_no_caustic_exits_1(capsys, tmp_path):
     render.write_image(path, render.render(scene).image, scene)
     code, _, err = run(capsys, "estimate-source", path, "--cavity", "circle:radius=40")
     assert code == 1 and "no caustic ridges found" in err and err.count("\n") == 1
+    assert "--outline" in err and "--pipeline light-3d" in err  # what to try
 
 
 def test_a_cavity_that_does_not_match_the_photo_is_reported(capsys, photo):

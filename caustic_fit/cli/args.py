@@ -19,6 +19,9 @@ PROG = "caustic-fit"
 # What the command line adds to a library error (by the error's class): the flag that
 # mends it.
 _HINTS = {"OutlineNotFound": " with --outline cx,cy,a,b,angle_deg",
+          "NoRidgesFound": " (if the outline found is wrong, give it with --outline "
+                           "cx,cy,a,b,angle_deg; if the photo shows other orders, try "
+                           "--bounces N or --pipeline light-3d)",
           "OutlineOffPhoto": " (see --outline cx,cy,a,b,angle_deg, in the photo's pixels)"}
 
 

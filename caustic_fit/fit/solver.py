@@ -49,7 +49,7 @@ def verdict(result, final, start_cost, tree):
     leaf of ``tree``), and a cost that ended at or below the start's."""
     if result == optx.RESULTS.nonlinear_max_steps_reached:
         return False, (f"{optx.RESULTS[result]} (the fit's limit is [solver] max_steps: "
-                       "raise it in a --pipeline file)")
+                       "raise it in the pipeline settings)")
     if result != optx.RESULTS.successful:
         return False, optx.RESULTS[result]
     if not (np.isfinite(final) and all(np.all(np.isfinite(np.asarray(v)))

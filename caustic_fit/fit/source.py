@@ -394,8 +394,8 @@ def _light_verdict(params, sigma):
         # No lamp or sun sends converging light; within its sigma of 0 it is parallel light.
         return False, (f"the fitted light converges (inverse_distance {q:.4f} +- {sq:.4f} "
                        "< 0): no lamp or sun fits the ridges; the model may draw orders "
-                       "the rim's shadow hides (try --pipeline light-3d, the light's 3D "
-                       "window, or another --bounces)")
+                       "the rim's shadow hides (try the light's 3D window, the packaged "
+                       "pipeline settings light-3d, or another number of bounces)")
     spread = light_spread(q, sq, float(sigma.from_angle))
     if spread > MAX_LIGHT_SPREAD:
         # (the first-order spread runs past 90 deg where the sigmas are huge: it is then

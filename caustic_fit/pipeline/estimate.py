@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float
 
-from caustic_fit.errors import RunError
+from caustic_fit.errors import NoRidgesFound
 from caustic_fit.fit.reflectivity import ReflectivityOptions, estimate_reflectivity
 from caustic_fit.fit.residuals import (
     nearest_orders,
@@ -127,8 +127,8 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
         is returned with ``doc["fit"]["converged"]`` False (the caller decides the exit).
 
     Raises:
-        RunError, InputError: see ``measure``; RunError too when too few ridge points lie
-            on the best-fitting caustic.
+        RunError, InputError: see ``measure``; ``NoRidgesFound`` (a RunError) too when
+            too few ridge points lie on the best-fitting caustic.
     """
     bounces = settings.model.bounces if bounces is None else int(bounces)
     started = time.perf_counter()
@@ -142,10 +142,8 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
     few = inlier.sum() < max(10, settings.extraction.min_inlier_fraction * len(d))
     if res.converged and few:
         # Ridge points that no caustic of the model passes through: edges, glints, noise.
-        raise RunError(f"no caustic ridges found: only {int(inlier.sum())} of {len(d)} ridge "
-                       "points lie on the best-fitting model caustic (if the outline found "
-                       "is wrong, give it with --outline; if the photo shows other orders, "
-                       "try --bounces or --pipeline light-3d)")
+        raise NoRidgesFound(f"no caustic ridges found: only {int(inlier.sum())} of {len(d)} "
+                            "ridge points lie on the best-fitting model caustic")
     tau = res.correlation
     res = ambiguity_checked(res, tau)
     refl = None

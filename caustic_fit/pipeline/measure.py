@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 from jaxtyping import Float
 
-from caustic_fit.errors import OutlineNotFound, RunError
+from caustic_fit.errors import NoRidgesFound, OutlineNotFound, RunError
 from caustic_fit.optics.wall import AbstractWall, Circle, Ellipse
 from caustic_fit.photo.calibration import Camera
 from caustic_fit.photo.ellipse import ImageEllipse, check_inside
@@ -169,9 +169,7 @@ def measure(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Setting
     if similarity and pmap.kind == "affine":
         pmap = similarity_map(ellipse, wall)
     if len(r) < 10:
-        raise RunError("no caustic ridges found inside the outline (the floor shows no "
-                       "bright caustic curve; if the outline found is wrong, give it with "
-                       "--outline)")
+        raise NoRidgesFound("no caustic ridges found inside the outline")
     points = pmap.to_plane(r.points)
     keep = np.arange(len(points))
     if len(points) > ex.max_points:  # evenly thinned, so the fit's cost stays bounded
