@@ -5,7 +5,7 @@ category, the share of wrong answers and of right ones, and the 1- and 2-sigma c
 of the right answers' errors (``roundtrip --random N --seed S`` prints the same table).
 
 Usage: python benchmarks/bench_population.py [--scenes 200] [--seed 2026] [--json OUT]
-       [--pipeline TOML]
+       [--pipeline TOML] [--pick I [I ...]]  (--pick: only those scenes of the population)
 """
 
 import argparse
@@ -24,14 +24,15 @@ def main():
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--json")
     ap.add_argument("--pipeline", help="settings overriding pipelines/roundtrip.toml "
-                    "(pipelines/light-3d.toml: the light's 3D window)")
+                    "(light-3d: the light's 3D window)")
+    ap.add_argument("--pick", type=int, nargs="+", help="only these scenes (indices)")
     args = ap.parse_args()
     t = time.perf_counter()
     done = lambda name: print(f"  {name} ({time.perf_counter() - t:.0f} s)", flush=True)  # noqa: E731
     settings = load_settings("roundtrip", args.pipeline)
-    rows = population.run_population(args.scenes, args.seed, settings, done)
+    rows = population.run_population(args.pick or args.scenes, args.seed, settings, done)
     summary = population.summarize(rows)
-    print(f"{args.scenes} scenes of population {args.seed} in {time.perf_counter() - t:.0f} s")
+    print(f"{len(rows)} scenes of population {args.seed} in {time.perf_counter() - t:.0f} s")
     print(population.table(summary))
     a = summary["all"]
     print(f"wrong {100 * a['wrong'] / a['scenes']:.1f}% (target <= 1%), worst wrong "

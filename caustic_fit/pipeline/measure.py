@@ -194,7 +194,7 @@ def outline_turn_sigma(m: Measurement, wall: AbstractWall) -> float:
     moves by that over (a - b) px. 0 where the turn comes from elsewhere: a circle (the
     fit holds its rotation), a lobed wall's registered curve, a camera's homography.
     """
-    if type(wall) is not Ellipse or m.plane_map.kind != "affine":
+    if not isinstance(wall, Ellipse) or m.plane_map.kind != "affine":
         return 0.0
     a, b = m.outline.axes
     return OUTLINE_HARMONIC_PX / max(float(a - b), 1e-9)

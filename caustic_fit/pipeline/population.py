@@ -191,8 +191,9 @@ def _camera_of(scene):
                   (int(scene.tables["camera"]["width"]), int(scene.tables["camera"]["height"])))
 
 
-def run_population(n: int, seed: int, settings, done=None) -> list[dict]:
-    """Render, estimate and judge scenes 0..n-1 of population ``seed``.
+def run_population(n, seed: int, settings, done=None) -> list[dict]:
+    """Render, estimate and judge scenes 0..n-1 of population ``seed`` (or, with ``n`` a
+    sequence of indices, those scenes).
 
     Returns:
         one row per scene: {"name", "categories", "status", "error", "error_sigma",
@@ -200,7 +201,7 @@ def run_population(n: int, seed: int, settings, done=None) -> list[dict]:
         ridge points on the fitted caustic); ``done(label)`` is called after each.
     """
     rows = []
-    for i in range(n):
+    for i in (range(n) if isinstance(n, int) else n):
         tables, cats = draw_scene(seed, i)
         scene = parse_scene(tables)
         camera = _camera_of(scene) if tables["camera"]["kind"] == "pinhole" else None
