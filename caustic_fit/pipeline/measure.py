@@ -180,9 +180,10 @@ def measure(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Setting
 # px: the second harmonic that the outline's edges may carry beyond their noise (the
 # antialiasing's offset toward the darker side differs between a lit and a shadowed
 # stretch of the floor's edge). It turns a near-round ellipse by h / (a - b): on the
-# population's top-down ellipse walls (seeds 2026 and 4711, 20 scenes) the found angle's
-# error times (a - b) is 0.002-0.29 px where the outline is otherwise right (a scene
-# with b/a = 0.965 turned by 2.3 deg, 6.6 px at the wall).
+# population's top-down ellipse walls (seeds 2026 and 4711, 20 scenes,
+# benchmarks/bench_population_maps.py) the found angle's error times (a - b) is
+# 0.002-0.29 px on 15 and 0.55 px on one; the other four outlines are wrong in other
+# ways (a scene with b/a = 0.965 turned by 2.3 deg, 6.6 px at the wall).
 OUTLINE_HARMONIC_PX = 0.3
 
 
