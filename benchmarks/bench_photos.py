@@ -80,7 +80,7 @@ def main():
                  "--overlay", str(args.out / f"{tag}.png"))
         print("  " + _strip(r.stdout if r.returncode == 0 else r.stderr, prefixes), flush=True)
     lum = read_photo(PHOTOS / "real-empty-mug-floor.jpg")
-    pts, grad, _ = outline._edges(lum)
+    pts, grad, _ = outline.edge_points(lum)
     hand = parse_outline(MUG_FLOOR_BY_HAND)
     _, cov = outline._support(hand, pts, grad, 1.0)
     cands = outline.ransac_candidates(lum, rounds=30, min_coverage=0.0)

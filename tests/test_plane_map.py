@@ -109,7 +109,11 @@ def test_plane_homography_refuses_a_non_circular_wall():
 def test_photo_ridges_maps_an_oblique_view_by_its_homography(oblique_render):
     """The photo commands' path (``pipeline.measure.photo_ridges``): with a camera the oblique view
     gets the plane's homography (within the 1 px of the test above); without one, the
-    affine map of a top-down view, which is off by far more across this tilted plane."""
+    homography of a focal length read off the floor and the wall's top
+    (``photo.uncalibrated.coaxial_floor``), within 1 px too (measured 0.56 px; the
+    affine map of a top-down view, which this replaced, is 76 px off), its focal length
+    within 3 of its sigmas of the render's 900 px (measured 914 +- 12), and the tilt
+    within 1 deg of the render's 32."""
     from caustic_fit.photo.calibration import Camera
     from caustic_fit.pipeline.measure import photo_ridges
 
@@ -118,9 +122,15 @@ def test_photo_ridges_maps_an_oblique_view_by_its_homography(oblique_render):
     _, pmap, _ = photo_ridges(lum, scene.wall, camera=cam)
     assert pmap.kind == "homography"
     assert errors(pmap, doc["camera"]["plane_homography"], 40.0)[0] < 1.0
-    _, affine, _ = photo_ridges(lum, scene.wall)
-    assert affine.kind == "affine"
-    assert errors(affine, doc["camera"]["plane_homography"], 40.0)[0] > 5.0
+    assert pmap.perspective.focal.origin == "camera file"
+    _, bare, _ = photo_ridges(lum, scene.wall)
+    assert bare.kind == "homography"
+    assert errors(bare, doc["camera"]["plane_homography"], 40.0)[0] < 1.0
+    focal = bare.perspective.focal
+    assert focal.origin == "two circles"
+    assert abs(focal.f_px - 900.0) < 3 * focal.sigma_px
+    for m in (pmap, bare):
+        assert m.perspective.tilt_deg(m.H) == pytest.approx(32.0, abs=1.0)
 
 
 def test_photo_ridges_predicts_a_floor_the_candidates_miss():

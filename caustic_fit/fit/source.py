@@ -42,6 +42,7 @@ from caustic_fit.fit.solver import covariance_sigma, lm_solve, take, verdict
 from caustic_fit.optics.numerics import safe_div, safe_sqrt
 from caustic_fit.optics.wall import AbstractWall
 from caustic_fit.persistent import persistent
+from caustic_fit.stats import correlation_factor
 
 
 @persistent
@@ -635,27 +636,3 @@ def _shadow_told(out, origin, problem, tight):
     unravel = jax.flatten_util.ravel_pytree(out["value"])[1]
     sigma_tree = unravel(jnp.asarray(np.sqrt(np.clip(np.diag(cov), 0, None))))
     return bool(bounded), dict(out, covariance=cov, sigma=sigma_tree), steps
-
-
-def correlation_factor(residuals: Float[ArrayLike, " P"], max_lag: int = 30) -> float:
-    """Variance inflation 1 + 2 sum_k rho_k of residuals in their order along the ridges.
-
-    Ridge points are spaced about a pixel apart while the noise that moves them is blurred
-    over the PSF and the extractor's scale, so neighbours move together and the
-    covariance of independent rows is too small by about this factor (the sum stops at
-    the first lag whose autocorrelation is not positive). Returns a float >= 1.
-    """
-    r = np.asarray(residuals, float)
-    r = r[np.isfinite(r)] - np.median(r[np.isfinite(r)]) if r.size else r
-    if r.size < 4 * max_lag:
-        return 1.0
-    var = float(np.mean(r * r))
-    if var <= 0:
-        return 1.0
-    tau = 1.0
-    for k in range(1, max_lag + 1):
-        rho = float(np.mean(r[k:] * r[:-k])) / var
-        if rho <= 0:
-            break
-        tau += 2 * rho
-    return tau

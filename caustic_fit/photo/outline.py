@@ -62,17 +62,17 @@ from caustic_fit.errors import OutlineNotFound
 from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.plane import circle_image, circle_poses
 
-__all__ = ["NO_OUTLINE", "SECTORS", "WORK_PX", "bright_arc", "choose_plane", "find_outline",
-           "find_outlines", "floor_below_rim", "inner_band_edge", "normal_edges",
-           "ransac_candidates", "refine",
-           "seam_below_rim", "seen_all_round"]
+__all__ = ["NO_OUTLINE", "SECTORS", "WORK_PX", "batch_coverage", "bright_arc", "choose_plane",
+           "edge_points", "find_outline", "find_outlines", "floor_below_rim", "inner_band_edge",
+           "normal_edges", "ransac_candidates", "refine", "seam_below_rim", "seen_all_round",
+           "wall_top_above"]
 
 WORK_PX = 800  # the longest side of the copy the RANSAC search runs on
 SECTORS = 72
 NO_OUTLINE = "no outline of a cup floor or liquid surface found ({}); give it by hand"
 
 
-def _edges(lum, sigma=1.5, noise_k=6.0):
+def edge_points(lum, sigma=1.5, noise_k=6.0):
     """Canny edges of a luminance image: (k, 2) pixel coords, (k, 2) unit gradients and
     (k,) labels of the connected edge chains (8-connected) they belong to.
 
@@ -138,7 +138,7 @@ def _batch_ellipses(q):
     return [np.where(bad, np.nan, z) for z in (u0, v0, a, b, t)]
 
 
-def _batch_score(params, pts, grad, tol, density):
+def batch_coverage(params, pts, grad, tol, density):
     """Saturated coverage of K ellipses by edge points: sum over 72 sectors of
     min(count, cap) / (72 cap), cap the count a fully supported sector would hold.
 
@@ -239,7 +239,7 @@ def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_cove
         coverage falls below ``min_coverage``: nothing is raised.
     """
     rng = np.random.default_rng(0) if rng is None else rng
-    pts, grad, lab = _edges(lum)
+    pts, grad, lab = edge_points(lum)
     H, W = lum.shape
     out = []
     for _ in range(rounds):
@@ -265,7 +265,7 @@ def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_cove
         if not ok.any():
             break
         params = [z[ok] for z in params]
-        score = np.concatenate([_batch_score([z[i:i + 100] for z in params], sp, sg, 2 * tol,
+        score = np.concatenate([batch_coverage([z[i:i + 100] for z in params], sp, sg, 2 * tol,
                                              density)
                                 for i in range(0, len(params[0]), 100)])
         k = int(np.argmax(score))
@@ -662,7 +662,7 @@ def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3, b
         wall: a ``Circle`` (its radius). K: (3, 3) intrinsics.
         depths: depths to try (length units; default 0.1 R to 3 R).
         tol: inlier distance of the edge points, px.
-        min_coverage: the least edge coverage (``_batch_score``) to accept.
+        min_coverage: the least edge coverage (``batch_coverage``) to accept.
         band: whether the rim has a band whose inner edge is the wall's top; False: the
             rim is a thin ring, ``rim`` itself the top circle (to the ring's width).
 
@@ -680,20 +680,31 @@ def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3, b
         # A thin ring's own inner edge lies within its width of it: the floor is deeper.
         depths = np.linspace(0.1 * R if band else 0.2 * R, 3 * R, 146)
     depths = np.asarray(depths, float)
-    pts, grad, _ = _edges(lum)
+    pts, grad, _ = edge_points(lum)
     best = (0.0, None)
     for up, centre in circle_poses(top, np.asarray(K, float), R):
         ells = [circle_image(K, centre - h * up, up, R) for h in depths]
         params = [np.array(v, float) for v in zip(*[
             (e.center[0], e.center[1], e.axes[0], e.axes[1], math.radians(e.angle_deg))
             for e in ells])]
-        score = _batch_score(params, pts, grad, tol, 1.0)  # every edge point (no subsample)
+        score = batch_coverage(params, pts, grad, tol, 1.0)  # every edge point (no subsample)
         i = int(np.argmax(score))
         if score[i] > best[0]:
             best = (float(score[i]), ells[i])
     if best[0] < min_coverage:
         return None, None
     return refine(lum, best[1]), top
+
+
+def wall_top_above(lum, floor, wall, K, tol=1.5, min_coverage=0.3):
+    """The wall's top circle above a floor's outline given by hand (oblique view, straight
+    round wall): the floor's circle moved up the wall, at the height whose image the edges
+    support best (``floor_below_rim`` upside down). Returns the refined ``ImageEllipse``,
+    or None where no height has ``min_coverage``."""
+    R = float(wall.mean_radius())
+    top, _ = floor_below_rim(lum, floor, wall, K, depths=-np.linspace(0.2 * R, 3 * R, 141),
+                             tol=tol, min_coverage=min_coverage, band=False)
+    return top
 
 
 def seen_all_round(lum, ellipse, K, radius, tol=1.5, min_support=0.5, n=360):
@@ -716,7 +727,7 @@ def seen_all_round(lum, ellipse, K, radius, tol=1.5, min_support=0.5, n=360):
         bool.
     """
     K = np.asarray(K, float)
-    pts, _, _ = _edges(lum)
+    pts, _, _ = edge_points(lum)
     H, W = lum.shape
     edge = np.full((H, W), 255, np.uint8)
     ij = np.round(pts).astype(int)

@@ -26,11 +26,14 @@ class PlaneMap:
     """Map between pixels (u, v) and the cavity frame (x, y) of the caustic plane.
 
     ``H`` (3 x 3) sends (x, y, 1) to (u, v, 1) up to scale; affine when its last row is
-    (0, 0, 1). ``kind`` is "affine" or "homography".
+    (0, 0, 1). ``kind`` is "affine" or "homography". An oblique view's homography keeps
+    what it was made from in ``perspective`` (``photo.focal.Perspective``: the
+    intrinsics, the focal length's sigma and origin, the rim), None otherwise.
     """
 
     H: np.ndarray
     kind: str
+    perspective: object = None
 
     def to_image(self, xy):
         """(..., 2) cavity-frame points -> (..., 2) pixels."""

@@ -24,6 +24,7 @@ from caustic_fit.errors import InputError, RunError
 from caustic_fit.overlay import draw_fit
 from caustic_fit.photo.calibration import Camera
 from caustic_fit.photo.ellipse import ImageEllipse
+from caustic_fit.photo.focal import exif_35mm, focal_prior
 from caustic_fit.photo.image import SUFFIXES, read_photo, require_contrast
 from caustic_fit.pipeline.estimate import estimate_photo
 from caustic_fit.pipeline.settings import Settings
@@ -138,8 +139,11 @@ def _estimate(job, path):
     wall = wall_from_spec(job.cavity)
     lum = read_photo(path, gamma=job.gamma, camera=job.camera)
     require_contrast(lum)
+    # An oblique view without a camera file reads its focal length off the photo, with the
+    # file's EXIF focal length (or a phone's typical one) as the prior.
+    camera = job.camera or focal_prior(lum.shape, exif_35mm(path))
     pf = estimate_photo(lum, wall, job.settings, job.bounces, job.outline, path,
-                        camera=job.camera, rim_height=job.rim_height)
+                        camera=camera, rim_height=job.rim_height)
     doc = dict(pf.doc)
     if job.overlay:
         target = overlay_path(job.overlay, path, job.many)

@@ -32,14 +32,16 @@ from caustic_fit.fit.source import (
 from caustic_fit.optics.wall import AbstractWall
 from caustic_fit.photo.calibration import Camera
 from caustic_fit.photo.ellipse import ImageEllipse
+from caustic_fit.photo.focal import Focal
+from caustic_fit.photo.plane import plane_homography
 from caustic_fit.photo.ridges import wall_band_px
 from caustic_fit.pipeline.measure import Measurement, measure, outline_turn_sigma, px_per_unit
 from caustic_fit.pipeline.settings import Settings
 from caustic_fit.specs import wall_to_dict
 
 __all__ = ["AMBIGUOUS", "COMPARABLE_CHI2", "PhotoFit", "ambiguity_checked", "data_frame_px",
-           "estimate_photo", "finite_or_null", "fit_options", "light_3d_doc", "photo_doc",
-           "reflectivity_doc", "source_doc", "source_position"]
+           "estimate_photo", "finite_or_null", "fit_options", "focal_spread", "light_3d_doc",
+           "photo_doc", "reflectivity_doc", "source_doc", "source_position", "view_doc"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,7 +108,8 @@ def fit_options(settings, wall, scale_px=None, turn_sigma=0.0):
 def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Settings,
                    bounces: int | None = None, outline: ImageEllipse | None = None,
                    photo: str = "photo", similarity: bool = False, reflectivity: bool = True,
-                   camera: Camera | None = None, rim_height: float | None = None) -> PhotoFit:
+                   camera: Camera | Focal | None = None,
+                   rim_height: float | None = None) -> PhotoFit:
     """Run estimate-source on one luminance image.
 
     Arguments:
@@ -116,8 +119,10 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
         outline: an ``ImageEllipse`` by hand, or None to find it.
         similarity: map a top-down view without stretch (``measure``).
         reflectivity: measure the reflectivity (where the settings enable it).
-        camera: a ``Camera`` (the photo already undistorted with it) or None; with it an
-            oblique view is mapped by the plane's homography (``measure``).
+        camera: a ``Camera`` (the photo already undistorted with it), a ``Focal`` (the
+            prior of the focal length of a view without a camera file: from EXIF,
+            ``photo.focal.focal_prior``) or None (a phone's typical prior); an oblique
+            view is mapped by the plane's homography (``measure``).
         rim_height: the rim's height above the caustic plane, the cavity's length unit,
             or None: with it the light's shadow is reported as the sun's elevation or the
             lamp's height (``light_3d_doc``).
@@ -135,8 +140,8 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
     m = measure(lum, wall, settings, outline, similarity, camera)
     measured = time.perf_counter()
     scale = px_per_unit(m.plane_map)
-    res = fit_source(m.points, wall, bounces,
-                     fit_options(settings, wall, scale, outline_turn_sigma(m, wall)))
+    options = fit_options(settings, wall, scale, outline_turn_sigma(m, wall))
+    res = fit_source(m.points, wall, bounces, options)
     d = res.distances * scale
     inlier = np.abs(d) <= settings.robust.scale * float(wall.mean_radius()) * scale
     few = inlier.sum() < max(10, settings.extraction.min_inlier_fraction * len(d))
@@ -145,7 +150,7 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
         raise NoRidgesFound(f"no caustic ridges found: only {int(inlier.sum())} of {len(d)} "
                             "ridge points lie on the best-fitting model caustic")
     tau = res.correlation
-    res = ambiguity_checked(res, tau)
+    res = focal_spread(ambiguity_checked(res, tau), m, wall, bounces, options)
     refl = None
     fitted = time.perf_counter()
     if reflectivity and settings.reflectivity.enabled:
@@ -168,6 +173,7 @@ def photo_doc(photo, m, wall, res, bounces, d, inlier, tau, refl):
         "source_px": src_px,
         "cavity": wall_to_dict(wall),
         "outline": m.outline.to_dict(),
+        "view": view_doc(m.plane_map),
         "reflectivity": refl,
         "fit": {"converged": res.converged,
                 "rms_px": float(np.sqrt(np.mean(d[inlier] ** 2))) if inlier.any() else None,
@@ -183,6 +189,41 @@ def photo_doc(photo, m, wall, res, bounces, d, inlier, tau, refl):
                 "ambiguous": res.message.startswith(AMBIGUOUS),
                 "message": res.message or "converged"},
     })
+
+
+def view_doc(pmap) -> dict:
+    """How the photo was mapped onto the caustic plane: the map's kind and matrix (cavity
+    frame to pixels), and for an oblique view its tilt and focal length (with its sigma
+    and origin: camera file, EXIF, two circles, phone prior)."""
+    view = pmap.perspective
+    return {"map": pmap.kind, "plane_map": np.asarray(pmap.H, float).tolist(),
+            "tilt_deg": None if view is None else view.tilt_deg(pmap.H),
+            "focal": None if view is None else view.focal.to_dict()}
+
+
+def focal_spread(res: SourceFit, m: Measurement, wall, bounces, options) -> SourceFit:
+    """``res`` with what the focal length's sigma moves added to its covariance.
+
+    An oblique view without a camera file is mapped with a focal length known to its
+    sigma (``photo.focal``): the ridge points are mapped again with the focal length one
+    sigma longer, the source fitted to them afresh, and the step to that answer added
+    to the covariance (``_merged``), as for two lights the photo cannot tell apart.
+    Where that fit does not converge the answer is withdrawn: converged False, with
+    the reason. A camera file's focal length (sigma 0) and a top-down view are left
+    alone.
+    """
+    view = m.plane_map.perspective
+    if not res.converged or view is None or view.focal.sigma_px <= 0:
+        return res
+    f = view.focal.f_px + view.focal.sigma_px
+    other = plane_homography(m.outline, wall, view.with_focal(f), view.rim)
+    alt = fit_source(other.to_plane(m.plane_map.to_image(m.points)), wall, bounces, options)
+    if not alt.converged:
+        return dataclasses.replace(res, converged=False, message=(
+            f"the fit does not converge with the focal length one sigma longer ({f:.0f} "
+            f"px, {view.focal.origin}): how far the unknown focal length moves the light "
+            "cannot be told; a camera file fixes it"))
+    return _merged(res, alt.params)
 
 
 # An alternative within this many units of chi^2 of the best fit is as good an answer.

@@ -12,10 +12,27 @@ from caustic_fit.errors import NoRidgesFound, OutlineNotFound, RunError
 from caustic_fit.optics.wall import AbstractWall, Circle, Ellipse
 from caustic_fit.photo.calibration import Camera
 from caustic_fit.photo.ellipse import ImageEllipse, check_inside
-from caustic_fit.photo.outline import NO_OUTLINE, find_outlines, floor_below_rim, seen_all_round
+from caustic_fit.photo.focal import (
+    Focal,
+    Perspective,
+    coaxial_focal,
+    combined,
+    focal_prior,
+    intrinsics,
+)
+from caustic_fit.photo.outline import (
+    NO_OUTLINE,
+    find_outlines,
+    floor_below_rim,
+    inner_band_edge,
+    refine,
+    seen_all_round,
+    wall_top_above,
+)
 from caustic_fit.photo.plane import PlaneMap, footprint_ellipse, plane_homography, plane_map
 from caustic_fit.photo.register import register_wall
 from caustic_fit.photo.ridges import RidgeOptions, Ridges, extract_ridges, wall_band_px
+from caustic_fit.photo.uncalibrated import coaxial_floor
 from caustic_fit.pipeline.settings import Settings
 
 __all__ = ["OUTLINE_HARMONIC_PX", "Measurement", "measure", "outline_turn_sigma", "photo_ridges",
@@ -56,11 +73,14 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
         lum: (H, W) float32 linear luminance (undistorted if a camera is known).
         wall: the cavity (``caustic_fit.specs.wall_from_spec``).
         outline: an ``ImageEllipse`` given by hand, or None to find it.
-        camera: a ``Camera`` or None. With it, an oblique view (the rim found
-            off the plane's outline's centre, or an outline of a circular wall
-            that is not round) is mapped by the plane's homography
-            (``plane.plane_homography``); otherwise, and always without a camera, by
-            the affine map of a top-down view.
+        camera: a ``Camera``, a ``Focal`` (the focal length's prior of a view without a
+            camera file, ``focal.focal_prior``: from EXIF where the caller has it) or
+            None (a phone's typical prior). An oblique view (the rim found off the plane's
+            outline's centre, or an outline of a circular wall that is not round) is
+            mapped by the plane's homography (``plane.plane_homography``) with the
+            camera's intrinsics, or without a camera with a focal length read from the
+            floor and the wall's top (``photo.focal``; the map keeps it, as
+            ``PlaneMap.focal``); a top-down view by an affine map.
         correct_bias: as in ``extract_ridges``.
         options: the ``RidgeOptions`` of ``extract_ridges`` (min_length, rel_low, ...).
 
@@ -77,8 +97,11 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
     returned is then the ellipse of that curve, and the ridges are looked for inside the
     curve itself.
     """
+    prior = camera if isinstance(camera, Focal) else None
+    camera = None if isinstance(camera, Focal) else camera
     rim = reg = None
-    if outline is not None:
+    given = outline is not None
+    if given:
         check_inside(outline, lum.shape)
     else:
         cx, cy, A, B, _ = footprint_ellipse(wall)
@@ -86,28 +109,27 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
     a, b = outline.axes
     # Oblique: the rim's image displaced from the plane's (the same wall curve higher up;
     # in a top-down view the two are concentric to a pixel), or a round wall's outline
-    # flattened by more than 2% (a top-down view is round to the outline's 0.2%).
+    # flattened by more than 1% (a top-down view is round to the outline's 0.2%; a 10 deg
+    # tilt flattens it by 1.5%).
     shift = 0.0 if rim is None else math.hypot(rim.center[0] - outline.center[0],
                                                rim.center[1] - outline.center[1])
     round_wall = isinstance(wall, Circle)
-    oblique = shift > max(1.0, 0.005 * a) or (round_wall and b < 0.98 * a)
-    if camera is not None and oblique:
-        if rim is not None and round_wall:
-            # The floor predicted from the rim's pose: the candidates often miss it.
-            floor, _ = floor_below_rim(lum, rim, wall, camera.K)
-            outline = floor or outline
-        elif round_wall:
-            # No rim apart from the outline: a thin wall's rim is a ring with no band,
-            # and the outline found may be that ring, the floor's edge below it (half
-            # hidden by the near wall). Taken only where the edges show it.
-            floor, _ = floor_below_rim(lum, outline, wall, camera.K, band=False)
-            if floor is not None:
-                outline, rim = floor, outline
-            elif seen_all_round(lum, outline, camera.K, float(wall.mean_radius())):
-                raise OutlineNotFound(NO_OUTLINE.format(
-                    "the ellipse found is seen all round, as the rim is, and no floor's "
-                    "edge shows below it"))
-        pmap = plane_homography(outline, wall, camera.K, rim)
+    oblique = shift > max(1.0, 0.005 * a) or (round_wall and b < 0.99 * a)
+    if oblique and round_wall and camera is None:
+        # No camera file: the focal length from the floor and the wall's top (two coaxial
+        # circles), with a prior where they leave it loose.
+        prior = focal_prior(lum.shape) if prior is None else prior
+        outline, rim, focal = _uncalibrated(lum, outline, rim, wall, prior, given)
+        view = Perspective(intrinsics(focal.f_px, lum.shape), focal, rim)
+        pmap = dataclasses.replace(plane_homography(outline, wall, view.K, rim),
+                                   perspective=view)
+    elif camera is not None and oblique:
+        if round_wall:
+            outline, rim, _ = _floor_under(lum, outline, rim, wall, camera.K)
+        view = Perspective(np.asarray(camera.K, float),
+                           Focal(float(camera.K[0, 0]), 0.0, "camera file"), rim)
+        pmap = dataclasses.replace(plane_homography(outline, wall, camera.K, rim),
+                                   perspective=view)
     elif not isinstance(wall, (Circle, Ellipse)):
         # An ellipse cannot follow a lobed wall, nor see how it is turned: the wall's own
         # curve laid onto the edges gives the map, and the outline is refitted to it.
@@ -123,6 +145,59 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
     if not mask.any():
         raise RunError("the outline leaves no floor inside its wall band")
     return outline, pmap, extract_ridges(lum, mask, options, correct_bias=correct_bias)
+
+
+def _floor_under(lum, outline, rim, wall, K):
+    """The floor's outline, the rim and the wall's top in an oblique view of a round wall
+    seen with intrinsics K: (floor, rim, top), top None where the wall's top circle is not
+    found.
+
+    Raises:
+        OutlineNotFound: no rim apart from the outline, the outline is seen all round (so
+            it is the rim) and no floor's edge shows below it.
+    """
+    if rim is not None:
+        # The floor predicted from the rim's pose: the candidates often miss it.
+        floor, top = floor_below_rim(lum, rim, wall, K)
+        return floor or outline, rim, top
+    # No rim apart from the outline: a thin wall's rim is a ring with no band, and the
+    # outline found may be that ring, the floor's edge below it (half hidden by the near
+    # wall). Taken only where the edges show it.
+    floor, _ = floor_below_rim(lum, outline, wall, K, band=False)
+    if floor is not None:
+        return floor, outline, outline
+    if seen_all_round(lum, outline, K, float(wall.mean_radius())):
+        raise OutlineNotFound(NO_OUTLINE.format(
+            "the ellipse found is seen all round, as the rim is, and no floor's edge "
+            "shows below it"))
+    return outline, None, None
+
+
+def _uncalibrated(lum, outline, rim, wall, prior, given=False):
+    """(floor, rim, Focal) of an oblique view of a round wall without a camera file.
+
+    The wall's top (the rim band's inner edge; without a band, the outline found, which
+    may be a thin rim's ring) and the floor below it are two coaxial circles: the floor
+    and the focal length are fitted together to the edges
+    (``uncalibrated.coaxial_floor``), and combined with ``prior``. An outline ``given``
+    by hand is the floor: the top is looked for above it (``outline.wall_top_above``)
+    and the two ellipses give the focal length (``focal.coaxial_focal``). Where no top
+    or no floor below it is found, the prior stands alone and the floor is looked for
+    as with a camera of the prior's focal length (``_floor_under``).
+    """
+    K = intrinsics(prior.f_px, lum.shape)
+    if given:
+        top = wall_top_above(lum, outline, wall, K)
+        est = None if top is None else coaxial_focal(outline, top, lum.shape)
+        return outline, top, combined(est, prior)
+    band = rim is not None
+    top = inner_band_edge(lum, rim) if band else outline
+    found = None if top is None else coaxial_floor(lum, refine(lum, top) if band else top,
+                                                   wall, prior)
+    if found is not None:
+        return found.floor, rim if band else outline, combined(found.focal, prior)
+    floor, rim, _ = _floor_under(lum, outline, rim, wall, K)
+    return floor, rim, prior
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,7 +220,7 @@ class Measurement:
 
 def measure(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Settings,
             outline: ImageEllipse | None = None, similarity: bool = False,
-            camera: Camera | None = None) -> Measurement:
+            camera: Camera | Focal | None = None) -> Measurement:
     """Outline, plane map, ridges and the ridge points in the cavity frame of one photo.
 
     Arguments:
@@ -154,7 +229,7 @@ def measure(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Setting
         outline: an ``ImageEllipse`` by hand, or None to find it.
         similarity: map a top-down view by ``similarity_map`` (no stretch), as a wall
             whose shape is fitted needs.
-        camera: a ``Camera`` or None (see ``photo_ridges``).
+        camera: a ``Camera``, a ``Focal`` prior or None (see ``photo_ridges``).
 
     Returns:
         ``Measurement``.
