@@ -15,6 +15,7 @@ import pytest
 
 import caustic_fit as cf
 from caustic_fit import fit
+from caustic_fit.fit.residuals import distances
 from caustic_fit.optics.caustic import theta_grid
 from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.plane import plane_map
@@ -42,6 +43,40 @@ def test_fit_recovers_a_known_source(from_angle, inverse_distance):
     assert abs(float(p.inverse_distance) - inverse_distance) < 4 * float(s.inverse_distance)
     assert float(s.from_angle) < 1e-3 and float(s.inverse_distance) < 2e-2  # not blown up
 
+
+
+def test_no_coverage_is_charged_where_the_photo_does_not_show_the_plane():
+    """An oblique view shows the floor only through the wall's top (``FitProblem.visible``):
+    the ridge points lie on the part of the caustic inside that disc. The coverage gaps
+    of model samples outside it are 0, those inside as without the disc; and the fit
+    finds the light from the part seen (within 4 sigmas)."""
+    wall = cf.Circle(300.0)
+    truth = cf.Source.polar(0.8, 1.6, wall)
+    curve = cf.caustics(wall, truth, theta_grid(3000), 1)
+    clean = np.asarray(curve.points[0])[np.asarray(curve.drawn[0])]
+    disc = (0.0, 0.0, 150.0)  # about half of the caustic
+    seen = np.hypot(clean[:, 0] - disc[0], clean[:, 1] - disc[1]) <= disc[2]
+    assert 0.2 < seen.mean() < 0.8  # the disc hides part of the caustic
+    rng = np.random.default_rng(7)
+    part = clean[seen]
+    points = part[rng.choice(len(part), 400, replace=False)] + rng.normal(0, 0.3, (400, 2))
+    zero = np.zeros(())
+    params = fit.SourceParams(np.asarray(0.8), np.asarray(1.6), np.zeros(2), zero, zero, zero)
+    gaps = {}
+    for key, visible in (("all", None), ("disc", disc)):
+        problem = fit.make_problem(points, wall, 1, visible=visible)
+        model = cf.caustics(wall, truth, problem.theta1, 1)
+        xy = np.asarray(model.points).reshape(-1, 2)
+        gaps[key] = np.asarray(distances(params, problem)[1])
+    inside = np.hypot(xy[:, 0] - disc[0], xy[:, 1] - disc[1]) <= disc[2]
+    assert np.any(gaps["all"][~inside] > 10.0)  # the hidden caustic has no points near it
+    assert np.all(gaps["disc"][~inside] == 0.0)
+    np.testing.assert_array_equal(gaps["disc"][inside], gaps["all"][inside])
+    res = fit.fit_source(points, wall, 1, fit.SourceFitOptions(visible=disc))
+    p, s = res.params, res.sigma
+    assert res.converged
+    assert abs(float(p.from_angle) - 0.8) < 4 * float(s.from_angle)
+    assert abs(float(p.inverse_distance) - 1.6) < 4 * float(s.inverse_distance)
 
 
 @pytest.mark.parametrize("q, sigma_q, sigma_angle", [(0.0, 0.01, 0.02), (0.5, 0.02, 0.01),

@@ -1,5 +1,6 @@
-"""The focal length from two coaxial circles (photo.focal) against pinhole projections of
-known cameras, computed here from the pinhole equations."""
+"""The floor and the focal length from two coaxial circles (photo.uncalibrated) on pictures
+of known cameras drawn here from the pinhole equations, and the focal length's prior
+(photo.focal)."""
 
 import math
 
@@ -8,15 +9,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from caustic_fit.optics.wall import Circle
 from caustic_fit.photo.ellipse import ImageEllipse
-from caustic_fit.photo.focal import (
-    PHONE_35MM,
-    Focal,
-    coaxial_focal,
-    combined,
-    exif_35mm,
-    focal_prior,
-)
+from caustic_fit.photo.focal import PHONE_35MM, Focal, combined, exif_35mm, focal_prior, intrinsics
+from caustic_fit.photo.uncalibrated import coaxial_floor
 
 SHAPE = (600, 800)  # (H, W)
 
@@ -40,51 +36,65 @@ def projected(f, tilt_deg, z, R=40.0, distance=300.0, pp=None, n=720):
     return ImageEllipse.from_cv(cv2.fitEllipseDirect(uv.astype(np.float32)))
 
 
-@pytest.mark.parametrize("tilt", [10.0, 20.0, 30.0, 40.0])
-@pytest.mark.parametrize("f", [600.0, 900.0, 1500.0])
-def test_the_focal_length_of_two_exact_outlines(tilt, f):
-    floor, top = projected(f, tilt, 0.0), projected(f, tilt, 40.0)
-    got = coaxial_focal(floor, top, SHAPE)
-    assert got is not None and got.origin == "two circles"
-    # float32 points in the ellipse fit: its parameters to ~1e-4 px, f to well under 0.5%
-    assert got.f_px == pytest.approx(f, rel=5e-3)
-    # the sigma the 0.2 px edge uncertainty gives shrinks as the tilt grows
-    assert 0 < got.sigma_px < 0.25 * f
+def cup_image(f, tilt_deg, depth=40.0, R=40.0, pp=None, k=4, noise=0.01):
+    """A blurred picture of a cup seen as ``projected`` says: the table (0.3), the wall
+    inside the top's image (0.8) and the floor where it shows through the top (0.5),
+    antialiased on a k x k grid of subpixels, with Gaussian read noise (seeded);
+    (image, floor, top)."""
+    floor, top = projected(f, tilt_deg, 0.0, R, pp=pp), projected(f, tilt_deg, depth, R, pp=pp)
+    H, W = SHAPE
+    v, u = np.mgrid[0:H * k, 0:W * k]
+    uv = np.stack([(u + 0.5) / k - 0.5, (v + 0.5) / k - 0.5], -1)
+    in_top, in_floor = top.gauge(uv) < 1, floor.gauge(uv) < 1
+    img = np.where(in_top, np.where(in_floor, 0.5, 0.8), 0.3).astype(np.float32)
+    img = img.reshape(H, k, W, k).mean(axis=(1, 3))
+    img = cv2.GaussianBlur(img, (0, 0), 1.2)
+    img += np.random.default_rng(5).normal(0, noise, img.shape).astype(np.float32)
+    return img, floor, top
+
+
+@pytest.mark.parametrize("tilt", [15.0, 25.0, 40.0])
+def test_the_floor_and_the_focal_length_from_a_picture(tilt):
+    """From the top's ellipse alone and a prior 20% long, the floor and f are fitted to
+    the picture's edges: f within 3 of its sigmas of the truth and within 5%, the floor's
+    centre within 0.3 px (the picture's blur and antialiasing leave a few hundredths)."""
+    img, floor, top = cup_image(900.0, tilt)
+    got = coaxial_floor(img, top, Circle(40.0), Focal(1080.0, 250.0, "phone prior"))
+    assert got is not None and got.focal.origin == "two circles"
+    assert abs(got.focal.f_px - 900.0) < 3 * got.focal.sigma_px
+    assert got.focal.f_px == pytest.approx(900.0, rel=0.05)
+    assert math.dist(got.floor.center, floor.center) < 0.3
+    assert got.depth == pytest.approx(40.0, rel=0.05)
+
+
+def test_a_camera_file_holds_the_focal_length():
+    img, floor, top = cup_image(900.0, 30.0)
+    got = coaxial_floor(img, top, Circle(40.0), intrinsics(900.0, SHAPE))
+    assert got.focal.origin == "camera file" and got.focal.sigma_px == 0
+    assert got.focal.f_px == pytest.approx(900.0, rel=1e-12)
+    assert got.depth == pytest.approx(40.0, rel=0.01)
+    assert math.dist(got.floor.center, floor.center) < 0.2
 
 
 def test_the_sigma_grows_toward_a_top_down_view():
-    s = [coaxial_focal(projected(900.0, t, 0.0), projected(900.0, t, 40.0), SHAPE).sigma_px
-         for t in (10.0, 20.0, 40.0)]
-    assert s[0] > s[1] > s[2]
+    prior = Focal(900.0, 200.0, "phone prior")
+    sigma = []
+    for tilt in (6.0, 30.0):
+        img, _, top = cup_image(900.0, tilt)
+        sigma.append(coaxial_floor(img, top, Circle(40.0), prior).focal.sigma_px)
+    assert sigma[0] > 1.5 * sigma[1]  # measured 17.5 and 8.5 px
 
 
-def test_the_sigma_is_honest_for_noisy_outlines():
-    """Outlines moved by 0.2 px (the sigma assumed per parameter): the focal length within
-    2 of its sigmas in at least 80% of 20 draws (95% expected; 20 draws leave room)."""
-    rng = np.random.default_rng(3)
-    floor, top = projected(900.0, 25.0, 0.0), projected(900.0, 25.0, 40.0)
-
-    def moved(e):
-        (u, v), (a, b), ang = e.center, e.axes, e.angle_deg
-        return ImageEllipse.make((u + rng.normal(0, 0.2), v + rng.normal(0, 0.2)),
-                                 (a + rng.normal(0, 0.2), b + rng.normal(0, 0.2)),
-                                 ang + math.degrees(rng.normal(0, 0.2) / (a - b)))
-
-    z = [(g.f_px - 900.0) / g.sigma_px
-         for g in (coaxial_focal(moved(floor), moved(top), SHAPE) for _ in range(20))]
-    assert np.mean(np.abs(z) <= 2) >= 0.8
-
-
-def test_one_circle_twice_gives_no_focal_length():
-    e = projected(900.0, 20.0, 0.0)
-    assert coaxial_focal(e, e, SHAPE) is None
-
-
-def test_circles_that_are_not_coaxial_give_no_focal_length():
-    floor = projected(900.0, 20.0, 0.0)
-    top = projected(900.0, 20.0, 40.0)
-    off = ImageEllipse.make((top.center[0] + 40.0, top.center[1]), top.axes, top.angle_deg + 25)
-    assert coaxial_focal(floor, off, SHAPE) is None
+def test_a_cropped_photo_moves_the_focal_length():
+    """The principal point is taken at the image centre: a photo cropped off centre by 5%
+    of its width (40 px) reads f off by more than at the centre (what bench_oblique
+    measures on renders)."""
+    prior = Focal(900.0, 200.0, "phone prior")
+    off = []
+    for pp in (None, ((SHAPE[1] - 1) / 2 + 40.0, (SHAPE[0] - 1) / 2)):
+        img, _, top = cup_image(900.0, 25.0, pp=pp)
+        off.append(abs(coaxial_floor(img, top, Circle(40.0), prior).focal.f_px - 900.0))
+    assert off[1] > off[0]
 
 
 def test_the_prior_from_the_35mm_equivalent():

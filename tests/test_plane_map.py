@@ -137,7 +137,7 @@ def test_photo_ridges_predicts_a_floor_the_candidates_miss():
     """The same oblique cup rendered with 6e6 rays: the floor's edge (half hidden behind
     the near wall) is not among the RANSAC candidates, and the outline finder alone takes
     the rim band's inner edge (more than 10 px from the floor's centre). With the camera, ``photo_ridges`` predicts the floor from the rim's pose
-    (``outline.floor_below_rim``): its centre within 1 px of the sidecar's, and the
+    (``uncalibrated.coaxial_floor`` with the camera's focal length): its centre within 1 px of the sidecar's, and the
     homography within 1 px over the plane's disc, as from the found floor above."""
     from caustic_fit.photo.calibration import Camera
     from caustic_fit.pipeline.measure import photo_ridges

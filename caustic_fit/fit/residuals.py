@@ -87,6 +87,10 @@ class FitProblem(eqx.Module):
         noise: the data's residual scale (length), by which the prior rows are weighted
             so that s^2 (J^T J)^-1 gives them their own variance.
         frame_free: (4,) FRAME_FREE flags (a circle holds the rotation).
+        visible: (3,) the disc of the plane the photo shows, (x, y, radius) in the data's
+            frame (radius inf: all of it): seen at a tilt, the near wall hides the floor
+            outside the wall top's shadow from the camera, and a model caustic there
+            costs no coverage.
         bounces: number of bounces in the model (static).
         shadowed: whether the model draws only what the light's 3D window lets reach
             the plane (``caustic_fit.optics.lit``, with ``SourceParams.log_shadow``) or,
@@ -104,9 +108,16 @@ class FitProblem(eqx.Module):
     frame_sigma: jax.Array
     noise: jax.Array
     frame_free: jax.Array
+    visible: jax.Array
     bounces: int = eqx.field(static=True)
     shadowed: bool = eqx.field(static=True, default=False)
     hold_shadow: bool = eqx.field(static=True, default=False)
+
+
+def _seen(samples, problem):
+    """(S,) whether model samples (S, 2), data frame, lie on the disc the photo shows."""
+    d = samples - problem.visible[:2]
+    return jnp.sum(d * d, axis=-1) <= problem.visible[2] ** 2
 
 
 def cauchy(r, c):
@@ -211,7 +222,8 @@ def distances(params, problem, wall=None, euclid=0.0):
         distance = euclid * safe_sqrt(d2) + (1 - euclid) * distance
     distance = jnp.where(jnp.any(drawn), distance, 10 * problem.robust_scale)
     gap = safe_sqrt(jnp.sum((model.points.reshape(-1, 2) - points[closest]) ** 2, axis=-1))
-    coverage = jnp.where(drawn, jnp.maximum(gap - 3 * problem.noise, 0.0), 0.0)
+    seen = drawn & _seen(model.points.reshape(-1, 2), problem)
+    coverage = jnp.where(seen, jnp.maximum(gap - 3 * problem.noise, 0.0), 0.0)
     if not problem.shadowed:
         return distance * problem.weight, coverage, jnp.zeros_like(distance)
     # The light's 3D window: a lit sample with no ridge point near it costs coverage, a
@@ -326,6 +338,7 @@ def shadow_costs(params, problem, log_shadows):
     # each sample's nearest point does not depend on the shadow, only whether it counts
     gap = safe_sqrt(jnp.min(gap2, axis=0))
     coverage = cauchy(jnp.maximum(gap - 3 * problem.noise, 0.0), c) ** 2
+    seen = _seen(samples, problem)
 
     def one(log_shadow):
         lit = drawn & (lit_weight(win, jnp.exp(log_shadow), problem.noise).reshape(-1) > 0.5)
@@ -333,7 +346,7 @@ def shadow_costs(params, problem, log_shadows):
         d = jnp.where(jnp.any(lit), safe_sqrt(jnp.where(jnp.isfinite(near), near, 0.0)),
                       10 * c)
         return (jnp.sum(problem.weight * cauchy(d, c) ** 2)
-                + problem.coverage_weight * jnp.sum(jnp.where(lit, coverage, 0.0)))
+                + problem.coverage_weight * jnp.sum(jnp.where(lit & seen, coverage, 0.0)))
 
     return jax.lax.map(one, log_shadows)
 
@@ -386,11 +399,12 @@ def noise_scale(params, problem):
 
 def make_problem(points, wall, bounces, samples=720, robust_scale=None, coverage_weight=0.05,
                  frame_sigma=(0.005, 0.005, 0.005), frame_free=None, noise=None,
-                 shadowed=False):
+                 shadowed=False, visible=None):
     """A ``FitProblem`` for ridge points (P, 2) in the cavity frame.
 
     ``robust_scale`` defaults to 1% of the mean radius; ``frame_sigma`` is (shift / mean
-    radius, rotation in rad, log scale); a circle's frame rotation is held.
+    radius, rotation in rad, log scale); a circle's frame rotation is held; ``visible``:
+    (x, y, radius) of the disc the photo shows, None for all of the plane.
     """
     points = np.asarray(points, float).reshape(-1, 2)
     weight = np.ones(len(points))
@@ -413,5 +427,6 @@ def make_problem(points, wall, bounces, samples=720, robust_scale=None, coverage
                       jnp.asarray(theta_grid(samples)), jnp.asarray(scale),
                       jnp.asarray(float(coverage_weight)), jnp.asarray(sigma),
                       jnp.asarray(scale if noise is None else float(noise)), jnp.asarray(free),
+                      jnp.asarray((0.0, 0.0, np.inf) if visible is None else visible, float),
                       int(bounces), bool(shadowed))
 

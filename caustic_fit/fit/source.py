@@ -202,6 +202,8 @@ class SourceFitOptions:
             independent between orders (what the extraction's bias correction leaves);
             its effect on the parameters is added to their covariance
             (``SourceFit.bias_covariance``). 0: noise only.
+        visible: (x, y, radius) of the disc of the plane the photo shows (cavity frame,
+            length units), None for all of it (``FitProblem.visible``).
     """
 
     samples: int = 720
@@ -221,6 +223,7 @@ class SourceFitOptions:
     shadows: tuple[float, ...] = ()
     ridge_bias: float = 0.0
     polish_scale: float = 5.0
+    visible: tuple[float, float, float] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -298,7 +301,8 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     points = np.asarray(points, float).reshape(-1, 2)
     shadowed = bool(o.shadows)
     problem = make_problem(points, wall, bounces, o.samples, o.robust_scale,
-                           o.coverage_weight, o.frame_sigma, shadowed=shadowed)
+                           o.coverage_weight, o.frame_sigma, shadowed=shadowed,
+                           visible=o.visible)
     clock = [time.perf_counter()]
     starts, chosen = _search(points, wall, bounces, o)
     clock.append(time.perf_counter())
@@ -377,7 +381,7 @@ def _thinned_problem(points, wall, bounces, o, problem):
     return make_problem(_evenly_thinned(points, o.loose_points), wall, bounces, o.samples,
                         float(problem.robust_scale),
                         o.coverage_weight * o.loose_points / len(points), o.frame_sigma,
-                        shadowed=bool(o.shadows))
+                        shadowed=bool(o.shadows), visible=o.visible)
 
 
 def _evenly_thinned(points, n):
@@ -474,7 +478,7 @@ def _search(points, wall, bounces, o):
     few = _evenly_thinned(points, o.score_points)
     scoring = make_problem(few, wall, bounces, o.samples, o.score_scale * radius,
                            o.score_coverage * _per_sample(o), o.frame_sigma,
-                           noise=0.003 * radius, shadowed=bool(o.shadows))
+                           noise=0.003 * radius, shadowed=bool(o.shadows), visible=o.visible)
     starts, score, full = _scored(starts, scoring, o.shadows)
     # A second round on local grids about twice as many candidates (the same batch size,
     # so the same compiled scorer): it ranks the basins better than the grid's spacing

@@ -60,12 +60,11 @@ import numpy as np
 
 from caustic_fit.errors import OutlineNotFound
 from caustic_fit.photo.ellipse import ImageEllipse
-from caustic_fit.photo.plane import circle_image, circle_poses
+from caustic_fit.photo.plane import circle_poses
 
 __all__ = ["NO_OUTLINE", "SECTORS", "WORK_PX", "batch_coverage", "bright_arc", "choose_plane",
-           "edge_points", "find_outline", "find_outlines", "floor_below_rim", "inner_band_edge",
-           "normal_edges", "ransac_candidates", "refine", "seam_below_rim", "seen_all_round",
-           "wall_top_above"]
+           "edge_points", "find_outline", "find_outlines", "inner_band_edge", "normal_edges",
+           "ransac_candidates", "refine", "seam_below_rim", "seen_all_round"]
 
 WORK_PX = 800  # the longest side of the copy the RANSAC search runs on
 SECTORS = 72
@@ -644,67 +643,6 @@ def find_outlines(lum, cavity_aspect=1.0, rng=None, rounds=8):
                                              "caustic's bright arc"))
     plane = refine(lum, refine(lum, pick, half_px=max(3.0, 2.5 / f), seam=seam), seam=seam)
     return plane, (None if rim == pick else rim)
-
-
-def floor_below_rim(lum, rim, wall, K, depths=None, tol=1.5, min_coverage=0.3, band=True):
-    """The floor's outline in an oblique view with a calibrated camera: the rim band's
-    inner edge (the top of the wall's inner surface, a circle of the wall's radius) moved
-    down a straight wall, at the depth whose image the edges support best.
-
-    The floor's edge is half hidden behind the near wall and faint where the rim's
-    shadow falls, so it is often not among the RANSAC candidates (the rim's inner edge or
-    a smaller wrong ellipse is picked instead). The top circle's pose (``circle_poses``:
-    two solutions) leaves one unknown, the depth; the edge coverage over depth peaks
-    clearly at the wall's height (tests/test_plane_map.py checks the predicted floor).
-
-    Arguments:
-        lum: (H, W) float32 luminance (undistorted). rim: the rim's ``ImageEllipse``.
-        wall: a ``Circle`` (its radius). K: (3, 3) intrinsics.
-        depths: depths to try (length units; default 0.1 R to 3 R).
-        tol: inlier distance of the edge points, px.
-        min_coverage: the least edge coverage (``batch_coverage``) to accept.
-        band: whether the rim has a band whose inner edge is the wall's top; False: the
-            rim is a thin ring, ``rim`` itself the top circle (to the ring's width).
-
-    Returns:
-        (floor, top): ``ImageEllipse``s, the floor's outline refined to subpixel accuracy
-        and the rim band's inner edge; (None, None) where the band's inner edge is not
-        found or no depth has the coverage (no error).
-    """
-    R = float(wall.mean_radius())
-    top = inner_band_edge(lum, rim) if band else rim
-    if top is None:
-        return None, None
-    top = refine(lum, top) if band else top
-    if depths is None:
-        # A thin ring's own inner edge lies within its width of it: the floor is deeper.
-        depths = np.linspace(0.1 * R if band else 0.2 * R, 3 * R, 146)
-    depths = np.asarray(depths, float)
-    pts, grad, _ = edge_points(lum)
-    best = (0.0, None)
-    for up, centre in circle_poses(top, np.asarray(K, float), R):
-        ells = [circle_image(K, centre - h * up, up, R) for h in depths]
-        params = [np.array(v, float) for v in zip(*[
-            (e.center[0], e.center[1], e.axes[0], e.axes[1], math.radians(e.angle_deg))
-            for e in ells])]
-        score = batch_coverage(params, pts, grad, tol, 1.0)  # every edge point (no subsample)
-        i = int(np.argmax(score))
-        if score[i] > best[0]:
-            best = (float(score[i]), ells[i])
-    if best[0] < min_coverage:
-        return None, None
-    return refine(lum, best[1]), top
-
-
-def wall_top_above(lum, floor, wall, K, tol=1.5, min_coverage=0.3):
-    """The wall's top circle above a floor's outline given by hand (oblique view, straight
-    round wall): the floor's circle moved up the wall, at the height whose image the edges
-    support best (``floor_below_rim`` upside down). Returns the refined ``ImageEllipse``,
-    or None where no height has ``min_coverage``."""
-    R = float(wall.mean_radius())
-    top, _ = floor_below_rim(lum, floor, wall, K, depths=-np.linspace(0.2 * R, 3 * R, 141),
-                             tol=tol, min_coverage=min_coverage, band=False)
-    return top
 
 
 def seen_all_round(lum, ellipse, K, radius, tol=1.5, min_support=0.5, n=360):

@@ -140,7 +140,8 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
     m = measure(lum, wall, settings, outline, similarity, camera)
     measured = time.perf_counter()
     scale = px_per_unit(m.plane_map)
-    options = fit_options(settings, wall, scale, outline_turn_sigma(m, wall))
+    options = dataclasses.replace(fit_options(settings, wall, scale, outline_turn_sigma(m, wall)),
+                                  visible=m.visible)
     res = fit_source(m.points, wall, bounces, options)
     d = res.distances * scale
     inlier = np.abs(d) <= settings.robust.scale * float(wall.mean_radius()) * scale
@@ -216,7 +217,7 @@ def focal_spread(res: SourceFit, m: Measurement, wall, bounces, options) -> Sour
     if not res.converged or view is None or view.focal.sigma_px <= 0:
         return res
     f = view.focal.f_px + view.focal.sigma_px
-    other = plane_homography(m.outline, wall, view.with_focal(f), view.rim)
+    other = plane_homography(m.outline, wall, view.with_focal(f), view.top)
     alt = fit_source(other.to_plane(m.plane_map.to_image(m.points)), wall, bounces, options)
     if not alt.converged:
         return dataclasses.replace(res, converged=False, message=(

@@ -15,7 +15,6 @@ from caustic_fit.photo.ellipse import ImageEllipse, check_inside
 from caustic_fit.photo.focal import (
     Focal,
     Perspective,
-    coaxial_focal,
     combined,
     focal_prior,
     intrinsics,
@@ -23,11 +22,9 @@ from caustic_fit.photo.focal import (
 from caustic_fit.photo.outline import (
     NO_OUTLINE,
     find_outlines,
-    floor_below_rim,
     inner_band_edge,
     refine,
     seen_all_round,
-    wall_top_above,
 )
 from caustic_fit.photo.plane import PlaneMap, footprint_ellipse, plane_homography, plane_map
 from caustic_fit.photo.register import register_wall
@@ -36,7 +33,7 @@ from caustic_fit.photo.uncalibrated import coaxial_floor
 from caustic_fit.pipeline.settings import Settings
 
 __all__ = ["OUTLINE_HARMONIC_PX", "Measurement", "measure", "outline_turn_sigma", "photo_ridges",
-           "px_per_unit", "similarity_map"]
+           "px_per_unit", "similarity_map", "visible_disc"]
 
 
 def px_per_unit(pmap: PlaneMap) -> float:
@@ -115,20 +112,17 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
                                                rim.center[1] - outline.center[1])
     round_wall = isinstance(wall, Circle)
     oblique = shift > max(1.0, 0.005 * a) or (round_wall and b < 0.99 * a)
-    if oblique and round_wall and camera is None:
-        # No camera file: the focal length from the floor and the wall's top (two coaxial
-        # circles), with a prior where they leave it loose.
-        prior = focal_prior(lum.shape) if prior is None else prior
-        outline, rim, focal = _uncalibrated(lum, outline, rim, wall, prior, given)
-        view = Perspective(intrinsics(focal.f_px, lum.shape), focal, rim)
-        pmap = dataclasses.replace(plane_homography(outline, wall, view.K, rim),
-                                   perspective=view)
-    elif camera is not None and oblique:
+    if oblique and (round_wall or camera is not None):
+        # The floor and the wall's top: two coaxial circles, which with no camera file
+        # give the focal length too (the prior where they leave it loose).
+        known = camera.K if camera is not None else (prior or focal_prior(lum.shape))
         if round_wall:
-            outline, rim, _ = _floor_under(lum, outline, rim, wall, camera.K)
-        view = Perspective(np.asarray(camera.K, float),
-                           Focal(float(camera.K[0, 0]), 0.0, "camera file"), rim)
-        pmap = dataclasses.replace(plane_homography(outline, wall, camera.K, rim),
+            outline, top, focal = _floor_and_top(lum, outline, rim, wall, known, given)
+        else:  # plane_homography refuses it, saying why
+            top, focal = rim, Focal(float(camera.K[0, 0]), 0.0, "camera file")
+        K = camera.K if camera is not None else intrinsics(focal.f_px, lum.shape)
+        view = Perspective(np.asarray(K, float), focal, top or rim)
+        pmap = dataclasses.replace(plane_homography(outline, wall, K, view.top),
                                    perspective=view)
     elif not isinstance(wall, (Circle, Ellipse)):
         # An ellipse cannot follow a lobed wall, nor see how it is turned: the wall's own
@@ -142,62 +136,64 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
     else:
         pmap = plane_map(outline, wall)
     mask = (reg or outline).mask(lum.shape, wall_band_px(outline))
+    top = pmap.perspective and pmap.perspective.top
+    if top is not None:
+        # Seen at a tilt, the floor shows only through the wall's top: outside the top's
+        # image lie the near wall and the rim in front of the floor.
+        mask &= top.mask(lum.shape, wall_band_px(top))
     if not mask.any():
         raise RunError("the outline leaves no floor inside its wall band")
     return outline, pmap, extract_ridges(lum, mask, options, correct_bias=correct_bias)
 
 
-def _floor_under(lum, outline, rim, wall, K):
-    """The floor's outline, the rim and the wall's top in an oblique view of a round wall
-    seen with intrinsics K: (floor, rim, top), top None where the wall's top circle is not
-    found.
+def _floor_and_top(lum, outline, rim, wall, known, given):
+    """(floor, top, Focal) of an oblique view of a round wall.
+
+    The wall's top (the rim band's inner edge; with no band, the outline found, which
+    may be a thin rim's ring) and the floor below it are two coaxial circles: the floor
+    is fitted to the edges below the top (``uncalibrated.coaxial_floor``), with the
+    focal length too where no camera file holds it. An outline ``given`` by hand is the
+    floor: the same fit finds the top above it, from half a radius up (nearer, the
+    floor's own edge beside a hand-placed outline would pass for it). Where no floor is
+    found the outline stands, and top is the rim or None.
+
+    Arguments:
+        known: a camera's K (3, 3), or the focal length's prior (``Focal``).
+
+    Returns:
+        (floor, top, focal): ``ImageEllipse``s, top None where none is found; focal the
+        camera file's (sigma 0) or the fit's combined with the prior (the prior alone
+        where nothing was fitted).
 
     Raises:
-        OutlineNotFound: no rim apart from the outline, the outline is seen all round (so
-            it is the rim) and no floor's edge shows below it.
+        OutlineNotFound: no rim apart from the outline, which is seen all round (so it is
+            the rim) with no floor's edge below it.
     """
-    if rim is not None:
-        # The floor predicted from the rim's pose: the candidates often miss it.
-        floor, top = floor_below_rim(lum, rim, wall, K)
-        return floor or outline, rim, top
-    # No rim apart from the outline: a thin wall's rim is a ring with no band, and the
-    # outline found may be that ring, the floor's edge below it (half hidden by the near
-    # wall). Taken only where the edges show it.
-    floor, _ = floor_below_rim(lum, outline, wall, K, band=False)
-    if floor is not None:
-        return floor, outline, outline
-    if seen_all_round(lum, outline, K, float(wall.mean_radius())):
+    R = float(wall.mean_radius())
+    held = not isinstance(known, Focal)
+    K = np.asarray(known, float) if held else intrinsics(known.f_px, lum.shape)
+
+    def focal_of(found):
+        if held:
+            return Focal(float(K[0, 0]), 0.0, "camera file")
+        return known if found is None else combined(found.focal, known)
+
+    if given:
+        found = coaxial_floor(lum, outline, wall, known, -np.linspace(0.5 * R, 3 * R, 88))
+        return outline, found and found.floor, focal_of(found)
+    band = rim is not None
+    top = inner_band_edge(lum, rim) if band else outline
+    top = refine(lum, top) if band and top is not None else top
+    # a thin ring's own inner edge lies within its width of it: its floor is deeper
+    depths = None if band else np.linspace(0.2 * R, 3 * R, 84)
+    found = None if top is None else coaxial_floor(lum, top, wall, known, depths)
+    if found is not None:
+        return found.floor, top, focal_of(found)
+    if not band and seen_all_round(lum, outline, K, R):
         raise OutlineNotFound(NO_OUTLINE.format(
             "the ellipse found is seen all round, as the rim is, and no floor's edge "
             "shows below it"))
-    return outline, None, None
-
-
-def _uncalibrated(lum, outline, rim, wall, prior, given=False):
-    """(floor, rim, Focal) of an oblique view of a round wall without a camera file.
-
-    The wall's top (the rim band's inner edge; without a band, the outline found, which
-    may be a thin rim's ring) and the floor below it are two coaxial circles: the floor
-    and the focal length are fitted together to the edges
-    (``uncalibrated.coaxial_floor``), and combined with ``prior``. An outline ``given``
-    by hand is the floor: the top is looked for above it (``outline.wall_top_above``)
-    and the two ellipses give the focal length (``focal.coaxial_focal``). Where no top
-    or no floor below it is found, the prior stands alone and the floor is looked for
-    as with a camera of the prior's focal length (``_floor_under``).
-    """
-    K = intrinsics(prior.f_px, lum.shape)
-    if given:
-        top = wall_top_above(lum, outline, wall, K)
-        est = None if top is None else coaxial_focal(outline, top, lum.shape)
-        return outline, top, combined(est, prior)
-    band = rim is not None
-    top = inner_band_edge(lum, rim) if band else outline
-    found = None if top is None else coaxial_floor(lum, refine(lum, top) if band else top,
-                                                   wall, prior)
-    if found is not None:
-        return found.floor, rim if band else outline, combined(found.focal, prior)
-    floor, rim, _ = _floor_under(lum, outline, rim, wall, K)
-    return floor, rim, prior
+    return outline, rim, focal_of(None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -210,12 +206,36 @@ class Measurement:
         ridges: the ``Ridges`` found inside the outline (pixels).
         points: (P, 2) ridge points in the cavity frame, length units (thinned to at
             most ``settings.extraction.max_points``).
+        visible: (x, y, radius) of the disc of the plane the photo shows, cavity frame,
+            length units (``visible_disc``), or None for all of it.
     """
 
     outline: ImageEllipse
     plane_map: PlaneMap
     ridges: Ridges
     points: np.ndarray
+    visible: tuple | None = None
+
+
+def visible_disc(pmap: PlaneMap) -> tuple | None:
+    """The disc of the caustic plane an oblique view shows: (x, y, radius), cavity frame.
+
+    A floor point shows where its sight line leaves through the wall's top, so the part
+    seen is the top circle's image carried onto the plane by the map: a circle again
+    (a central projection between parallel planes is a similarity), fitted here (Kasa's
+    algebraic fit, exact on a circle), less the ridge mask's band along the top. None for
+    a view with no wall's top (a top-down view shows the whole floor).
+    """
+    top = pmap.perspective.top if pmap.perspective is not None else None
+    if top is None:
+        return None
+    inner = ImageEllipse.make(top.center, (top.axes[0] - wall_band_px(top),
+                                           top.axes[1] - wall_band_px(top)), top.angle_deg)
+    xy = pmap.to_plane(inner.points(360)[0])
+    A = np.column_stack([xy, np.ones(len(xy))])
+    (a, b, c), *_ = np.linalg.lstsq(A, np.sum(xy * xy, axis=1), rcond=None)
+    x0, y0 = a / 2, b / 2
+    return (float(x0), float(y0), float(math.sqrt(max(c + x0 * x0 + y0 * y0, 0.0))))
 
 
 def measure(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Settings,
@@ -249,7 +269,7 @@ def measure(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Setting
     keep = np.arange(len(points))
     if len(points) > ex.max_points:  # evenly thinned, so the fit's cost stays bounded
         keep = np.linspace(0, len(points) - 1, ex.max_points).round().astype(int)
-    return Measurement(ellipse, pmap, r, points[keep])
+    return Measurement(ellipse, pmap, r, points[keep], visible_disc(pmap))
 
 
 # px: the second harmonic that the outline's edges may carry beyond their noise (the
