@@ -32,7 +32,9 @@ SCENES = [
     ({"kind": "parallel", "from_deg": 17.2, "elevation_deg": 17.0}, 60.0, 3),
     pytest.param(({"kind": "parallel", "from_deg": -120.0, "elevation_deg": 40.0}, 25.0, 2),
                  marks=pytest.mark.slow),
-    ({"kind": "point", "x": 8.0, "y": -5.0, "height": 70.0}, 40.0, 2),
+    # a minute and more of compiling from a cold cache: the suite keeps the deep cup
+    pytest.param(({"kind": "point", "x": 8.0, "y": -5.0, "height": 70.0}, 40.0, 2),
+                 marks=pytest.mark.slow),
     pytest.param(({"kind": "point", "x": -90.0, "y": 40.0, "height": 80.0}, 30.0, 2),
                  marks=pytest.mark.slow),
 ]

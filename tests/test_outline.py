@@ -261,3 +261,9 @@ def test_no_seam_in_photos_without_one(photos_dir, name):
     _, rim = outline.find_outlines(lum)
     assert rim is not None
     assert outline.seam_below_rim(lum, rim) is None
+
+
+def test_normal_edges_of_no_points_is_empty():
+    pts, found = outline.normal_edges(np.zeros((40, 40), np.float32), np.zeros((0, 2)),
+                                      np.zeros((0, 2)), 3.0)
+    assert pts.shape == (0, 2) and found.shape == (0,)

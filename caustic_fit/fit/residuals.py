@@ -398,8 +398,7 @@ def noise_scale(params, problem):
 
 
 def make_problem(points, wall, bounces, samples=720, robust_scale=None, coverage_weight=0.05,
-                 frame_sigma=(0.005, 0.005, 0.005), frame_free=None, noise=None,
-                 shadowed=False, visible=None):
+                 frame_sigma=(0.005, 0.005, 0.005), noise=None, shadowed=False, visible=None):
     """A ``FitProblem`` for ridge points (P, 2) in the cavity frame.
 
     ``robust_scale`` defaults to 1% of the mean radius; ``frame_sigma`` is (shift / mean
@@ -420,7 +419,7 @@ def make_problem(points, wall, bounces, samples=720, robust_scale=None, coverage
     radius = float(wall.mean_radius())
     scale = 0.01 * radius if robust_scale is None else float(robust_scale)
     sigma = np.asarray(frame_sigma, float) * np.array([radius, 1.0, 1.0])
-    free = np.array(FRAME_FREE if frame_free is None else frame_free, float)
+    free = np.array(FRAME_FREE, float)
     if isinstance(wall, Circle):
         free[2] = 0.0
     return FitProblem(wall, jnp.asarray(points), jnp.asarray(weight),

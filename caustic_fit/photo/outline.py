@@ -518,6 +518,8 @@ def normal_edges(lum, p, nrm, half, seam=False, polarity=0):
         is raised.
     """
     n = len(p)
+    if n == 0:
+        return np.zeros((0, 2)), np.zeros(0, bool)
     # linear light: the blurred step's steepest point is the edge itself (a compressed
     # image would move it toward the dark side)
     step = 0.25

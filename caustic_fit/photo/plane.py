@@ -128,6 +128,10 @@ def circle_poses(ellipse, K, radius):
     Returns:
         list of two (n, t): the unit normal of the plane pointing toward the camera and
         the circle's centre, both (3,) in camera coordinates (x right, y down, z forward).
+
+    Raises:
+        ValueError: no circle cuts the ellipse's cone (an ellipse and K that no view of a
+            circle gives: a trial focal length far off).
     """
     Cn = K.T @ conic_matrix(ellipse) @ K
     lam, Q = np.linalg.eigh(Cn)
@@ -146,7 +150,10 @@ def circle_poses(ellipse, K, radius):
         # the cone in (x', y, z'): l2 (x'^2 + y^2) + 2 B x' z' + G z'^2 = 0 on z' = d
         B = sgn * (l1 - l3) * sw * cw
         G = l1 * sw ** 2 + l3 * cw ** 2
-        d = radius * l2 / math.sqrt(B * B - G * l2)
+        disc = B * B - G * l2
+        if not disc > 0:  # l2 = l1 or rounding: no circle cuts this cone so
+            raise ValueError("the ellipse's cone has no circular section")
+        d = radius * l2 / math.sqrt(disc)
         centre = (-B * d / l2) * xp + d * zp
         out.append((-zp, centre))
     return out

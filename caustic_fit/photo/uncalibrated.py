@@ -114,7 +114,11 @@ def _fit(lum, ref, theta, K0, R, k, hold_focal=False, rounds=3):
         full = x.copy()
         full[free] = z
         e = _ellipse(full[2:])
-        return np.concatenate([_gap(e, a_uv), scale * _radial(full[:2], e, b_uv, K0, R, k)])
+        try:
+            far = scale * _radial(full[:2], e, b_uv, K0, R, k)
+        except ValueError:  # a trial step past any cone's pose: far off, the step refused
+            far = np.full(len(b_uv), 1e3)
+        return np.concatenate([_gap(e, a_uv), far])
 
     for _ in range(rounds):
         e = _ellipse(x[2:])
@@ -180,7 +184,10 @@ def coaxial_floor(lum, top: ImageEllipse, wall, focal: Focal | np.ndarray, depth
     best = (min_coverage, None)
     for log_f in log_fs:
         for k in (0, 1):
-            K, up, centre = _pose(top, log_f, K0, R, k)
+            try:
+                K, up, centre = _pose(top, log_f, K0, R, k)
+            except ValueError:  # no pose at this focal length (circle_poses)
+                continue
             ells = [circle_image(K, centre - h * up, up, R, n=90) for h in depths]
             params = [np.array(v, float) for v in zip(*[
                 (e.center[0], e.center[1], e.axes[0], e.axes[1], math.radians(e.angle_deg))

@@ -122,8 +122,14 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
             top, focal = rim, Focal(float(camera.K[0, 0]), 0.0, "camera file")
         K = camera.K if camera is not None else intrinsics(focal.f_px, lum.shape)
         view = Perspective(np.asarray(K, float), focal, top or rim)
-        pmap = dataclasses.replace(plane_homography(outline, wall, K, view.top),
-                                   perspective=view)
+        if focal.origin == "phone prior":
+            # Nothing measured or recorded the focal length: a guessed perspective
+            # distorts the map more than the affine map of a distant view does (the
+            # third-party renders of benchmarks/bench_photos.py).
+            pmap = plane_map(outline, wall)
+        else:
+            pmap = dataclasses.replace(plane_homography(outline, wall, K, view.top),
+                                       perspective=view)
     elif not isinstance(wall, (Circle, Ellipse)):
         # An ellipse cannot follow a lobed wall, nor see how it is turned: the wall's own
         # curve laid onto the edges gives the map, and the outline is refitted to it.
