@@ -187,3 +187,30 @@ def test_a_thin_rim_seen_all_round_is_not_taken_for_the_floor():
     cam = Camera(K, np.zeros(5), lum.shape[::-1])
     with pytest.raises(OutlineNotFound, match="seen all round, as the rim is"):
         photo_ridges(lum, scene.wall, camera=cam)
+
+
+def test_estimate_source_without_a_camera_file_is_right_on_an_oblique_render(oblique_render):
+    """estimate-source on the 32 deg render, with its camera file and without: the lamp
+    outside (from -120.26 deg, inverse_distance 0.288) within the population's bounds
+    for a light outside (0.5 deg, 0.03) and 2 sigmas, either way. Without the file the
+    JSON says the focal length came from the two circles, the tilt is within 1 deg, and
+    the focal length's sigma widens the azimuth's (measured 0.157 deg against 0.149)."""
+    from caustic_fit.photo.calibration import Camera
+    from caustic_fit.pipeline import load_settings
+    from caustic_fit.pipeline.estimate import estimate_photo
+
+    scene, lum, doc = oblique_render
+    settings = load_settings("estimate-source")
+    cam = Camera(np.array(doc["camera"]["K"]), np.zeros(5), lum.shape[::-1])
+    docs = [estimate_photo(lum, scene.wall, settings, scene.bounces, camera=c).doc
+            for c in (cam, None)]
+    for d in docs:
+        s = d["source"]
+        assert d["fit"]["converged"]
+        err = (s["from_deg"] - (-120.256) + 180) % 360 - 180
+        assert abs(err) < 0.5 and abs(err) < 2 * s["sigma"]["from_deg"] + 1e-9
+        assert abs(s["inverse_distance"] - 0.288) < 0.03
+    assert docs[0]["view"]["focal"]["origin"] == "camera file"
+    assert docs[1]["view"]["focal"]["origin"] == "two circles"
+    assert docs[1]["view"]["tilt_deg"] == pytest.approx(32.0, abs=1.0)
+    assert docs[1]["source"]["sigma"]["from_deg"] > docs[0]["source"]["sigma"]["from_deg"]
