@@ -123,6 +123,7 @@ def main():
                             fo = view and view["focal"]
                             out.append(f"{fo['focal_px']:>7.0f} +-{fo['sigma_px']:>4.0f}  "
                                        f"{fo['origin']}" if fo else
+                                       "affine (no focal length found)" if pf else
                                        (row.get("error") or "")[:60])
                         tally[(tilt, offset, key)][status].append(within(err, z, inside, tilt))
                     print(out[0], out[1], "|", *out[2:], flush=True)

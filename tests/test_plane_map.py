@@ -110,10 +110,8 @@ def test_photo_ridges_maps_an_oblique_view_by_its_homography(oblique_render):
     """The photo commands' path (``pipeline.measure.photo_ridges``): with a camera the oblique view
     gets the plane's homography (within the 1 px of the test above); without one, the
     homography of a focal length read off the floor and the wall's top
-    (``photo.uncalibrated.coaxial_floor``), within 1 px too (measured 0.56 px; the
-    affine map of a top-down view, which this replaced, is 76 px off), its focal length
-    within 3 of its sigmas of the render's 900 px (measured 914 +- 12), and the tilt
-    within 1 deg of the render's 32."""
+    (``photo.uncalibrated.coaxial_floor``), within 1 px too, its focal length within 3
+    of its sigmas of the render's 900 px, and the tilt within 1 deg of the render's 32."""
     from caustic_fit.photo.calibration import Camera
     from caustic_fit.pipeline.measure import photo_ridges
 
@@ -194,7 +192,7 @@ def test_estimate_source_without_a_camera_file_is_right_on_an_oblique_render(obl
     outside (from -120.26 deg, inverse_distance 0.288) within the population's bounds
     for a light outside (0.5 deg, 0.03) and 2 sigmas, either way. Without the file the
     JSON says the focal length came from the two circles, the tilt is within 1 deg, and
-    the focal length's sigma widens the azimuth's (measured 0.157 deg against 0.149)."""
+    the sigmas of the focal length and the principal point widen the azimuth's."""
     from caustic_fit.photo.calibration import Camera
     from caustic_fit.pipeline import load_settings
     from caustic_fit.pipeline.estimate import estimate_photo

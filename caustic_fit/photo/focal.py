@@ -17,12 +17,16 @@ import numpy as np
 
 from caustic_fit.photo.ellipse import ImageEllipse
 
-__all__ = ["PHONE_35MM", "Focal", "Perspective", "combined", "exif_35mm", "focal_prior",
-           "intrinsics"]
+__all__ = ["PHONE_35MM", "PRINCIPAL_SIGMA", "Focal", "Perspective", "combined", "exif_35mm",
+           "focal_prior", "intrinsics"]
 
 # mm, 35 mm equivalent: phones' main cameras are 23-28 mm; a crop or a second lens moves
 # it, hence the width of the prior (one sigma).
 PHONE_35MM = (26.0, 6.0)
+# share of the image width: how far an uncropped photo's principal point lies from the
+# image centre (lens and sensor assembly; calibrated phone cameras are within about 1%).
+# A crop moves it farther, which no sigma here covers (benchmarks/bench_oblique.py).
+PRINCIPAL_SIGMA = 0.01
 _DIAGONAL_35MM = math.hypot(36.0, 24.0)
 
 
@@ -42,12 +46,14 @@ class Focal:
 @dataclasses.dataclass(frozen=True)
 class Perspective:
     """What an oblique view's plane homography was made from: the intrinsics K (3, 3),
-    the ``Focal`` (sigma 0 for a camera file's) and the wall's top (the rim band's inner
-    edge; the rim where that was not found), an ``ImageEllipse`` or None."""
+    the ``Focal`` (sigma 0 for a camera file's), the wall's top (the rim band's inner
+    edge; the rim where that was not found), an ``ImageEllipse`` or None, and the
+    principal point's sigma per axis, px (0 for a camera file's)."""
 
     K: np.ndarray
     focal: Focal
     top: ImageEllipse | None
+    principal_sigma_px: float = 0.0
 
     def tilt_deg(self, H) -> float:
         """The angle between the camera's axis and the plane's normal, deg, of the plane
@@ -56,10 +62,13 @@ class Perspective:
         n = np.cross(r[:, 0], r[:, 1])
         return math.degrees(math.acos(min(1.0, abs(n[2]) / np.linalg.norm(n))))
 
-    def with_focal(self, f_px) -> np.ndarray:
-        """K with its focal length set to ``f_px`` (the principal point kept)."""
+    def moved(self, df=0.0, du=0.0, dv=0.0) -> np.ndarray:
+        """K with its focal length longer by ``df`` and its principal point moved by
+        (du, dv), px."""
         K = np.array(self.K, float)
-        K[0, 0] = K[1, 1] = f_px
+        K[0, 0] += df
+        K[1, 1] += df
+        K[:2, 2] += (du, dv)
         return K
 
 

@@ -40,8 +40,9 @@ from caustic_fit.pipeline.settings import Settings
 from caustic_fit.specs import wall_to_dict
 
 __all__ = ["AMBIGUOUS", "COMPARABLE_CHI2", "PhotoFit", "ambiguity_checked", "data_frame_px",
-           "estimate_photo", "finite_or_null", "fit_options", "focal_spread", "light_3d_doc",
-           "photo_doc", "reflectivity_doc", "source_doc", "source_position", "view_doc"]
+           "estimate_photo", "finite_or_null", "fit_options", "light_3d_doc",
+           "photo_doc", "reflectivity_doc", "source_doc", "source_position", "view_doc",
+           "view_spread"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,7 +152,7 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
         raise NoRidgesFound(f"no caustic ridges found: only {int(inlier.sum())} of {len(d)} "
                             "ridge points lie on the best-fitting model caustic")
     tau = res.correlation
-    res = focal_spread(ambiguity_checked(res, tau), m, wall, bounces, options)
+    res = view_spread(ambiguity_checked(res, tau), m, wall, bounces, options)
     refl = None
     fitted = time.perf_counter()
     if reflectivity and settings.reflectivity.enabled:
@@ -194,37 +195,47 @@ def photo_doc(photo, m, wall, res, bounces, d, inlier, tau, refl):
 
 def view_doc(pmap) -> dict:
     """How the photo was mapped onto the caustic plane: the map's kind and matrix (cavity
-    frame to pixels), and for an oblique view its tilt and focal length (with its sigma
-    and origin: camera file, EXIF, two circles, phone prior)."""
+    frame to pixels), and for an oblique view its tilt, focal length (with its sigma and
+    origin: camera file, EXIF, two circles, phone prior) and principal point (with its
+    sigma: 0 from a camera file)."""
     view = pmap.perspective
     return {"map": pmap.kind, "plane_map": np.asarray(pmap.H, float).tolist(),
             "tilt_deg": None if view is None else view.tilt_deg(pmap.H),
-            "focal": None if view is None else view.focal.to_dict()}
+            "focal": None if view is None else view.focal.to_dict(),
+            "principal_px": None if view is None else view.K[:2, 2].tolist(),
+            "principal_sigma_px": None if view is None else view.principal_sigma_px}
 
 
-def focal_spread(res: SourceFit, m: Measurement, wall, bounces, options) -> SourceFit:
-    """``res`` with what the focal length's sigma moves added to its covariance.
+def view_spread(res: SourceFit, m: Measurement, wall, bounces, options) -> SourceFit:
+    """``res`` with what the view's own unknowns move added to its covariance.
 
     An oblique view without a camera file is mapped with a focal length known to its
-    sigma (``photo.focal``): the ridge points are mapped again with the focal length one
-    sigma longer, the source fitted to them afresh, and the step to that answer added
+    sigma and a principal point assumed at the image centre to its sigma
+    (``photo.focal.Perspective``): for each, the ridge points are mapped again with it
+    one sigma off, the source fitted to them afresh, and the step to that answer added
     to the covariance (``_merged``), as for two lights the photo cannot tell apart.
-    Where that fit does not converge the answer is withdrawn: converged False, with
-    the reason. A camera file's focal length (sigma 0) and a top-down view are left
-    alone.
+    Where such a fit does not converge the answer is withdrawn: converged False, with
+    the reason. A camera file's view (sigmas 0) and a top-down view are left alone.
     """
     view = m.plane_map.perspective
-    if not res.converged or view is None or view.focal.sigma_px <= 0:
+    if not res.converged or view is None:
         return res
-    f = view.focal.f_px + view.focal.sigma_px
-    other = plane_homography(m.outline, wall, view.with_focal(f), view.top)
-    alt = fit_source(other.to_plane(m.plane_map.to_image(m.points)), wall, bounces, options)
-    if not alt.converged:
-        return dataclasses.replace(res, converged=False, message=(
-            f"the fit does not converge with the focal length one sigma longer ({f:.0f} "
-            f"px, {view.focal.origin}): how far the unknown focal length moves the light "
-            "cannot be told; a camera file fixes it"))
-    return _merged(res, alt.params)
+    moves = [(view.moved(df=view.focal.sigma_px), "the focal length")]
+    moves += [(view.moved(**{k: view.principal_sigma_px}), "the principal point")
+              for k in ("du", "dv")]
+    for K, what in moves:
+        if np.array_equal(K, view.K):
+            continue
+        other = plane_homography(m.outline, wall, K, view.top)
+        alt = fit_source(other.to_plane(m.plane_map.to_image(m.points)), wall, bounces,
+                         options)
+        if not alt.converged:
+            return dataclasses.replace(res, converged=False, message=(
+                f"the fit does not converge with {what} one sigma off ({view.focal.origin}"
+                "): how far the view's unknowns move the light cannot be told; a camera "
+                "file fixes them"))
+        res = _merged(res, alt.params)
+    return res
 
 
 # An alternative within this many units of chi^2 of the best fit is as good an answer.

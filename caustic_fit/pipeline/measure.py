@@ -13,6 +13,7 @@ from caustic_fit.optics.wall import AbstractWall, Circle, Ellipse
 from caustic_fit.photo.calibration import Camera
 from caustic_fit.photo.ellipse import ImageEllipse, check_inside
 from caustic_fit.photo.focal import (
+    PRINCIPAL_SIGMA,
     Focal,
     Perspective,
     combined,
@@ -121,7 +122,8 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
         else:  # plane_homography refuses it, saying why
             top, focal = rim, Focal(float(camera.K[0, 0]), 0.0, "camera file")
         K = camera.K if camera is not None else intrinsics(focal.f_px, lum.shape)
-        view = Perspective(np.asarray(K, float), focal, top or rim)
+        view = Perspective(np.asarray(K, float), focal, top or rim,
+                           0.0 if camera is not None else PRINCIPAL_SIGMA * lum.shape[1])
         if focal.origin == "phone prior":
             # Nothing measured or recorded the focal length: a guessed perspective
             # distorts the map more than the affine map of a distant view does (the
