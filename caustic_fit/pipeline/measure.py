@@ -143,12 +143,13 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
         outline = ImageEllipse.from_cv(cv2.fitEllipse(reg.curve.astype(np.float32)))
     else:
         pmap = plane_map(outline, wall)
+    # Seen at a tilt the floor shows only through the wall's top, and the ridges outside
+    # the top's image lie on the near rim: leaving them out is right, but on population
+    # 2026-0011 it left two short arcs that a lamp inside fits, 189 sigmas off, where
+    # with them the fit is refused (docs/benchmarks.md, session 12). The mask waits for
+    # a fit that weighs the rim's shadow; the coverage term already keeps to what shows
+    # (``visible_disc``).
     mask = (reg or outline).mask(lum.shape, wall_band_px(outline))
-    top = pmap.perspective and pmap.perspective.top
-    if top is not None:
-        # Seen at a tilt, the floor shows only through the wall's top: outside the top's
-        # image lie the near wall and the rim in front of the floor.
-        mask &= top.mask(lum.shape, wall_band_px(top))
     if not mask.any():
         raise RunError("the outline leaves no floor inside its wall band")
     return outline, pmap, extract_ridges(lum, mask, options, correct_bias=correct_bias)
