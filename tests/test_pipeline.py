@@ -169,6 +169,9 @@ def test_roundtrip_prints_truth_against_estimate(capsys, tmp_path):
     assert row["light_3d"]["height"] is None and "rim's shadow" in row["light_3d"]["reason"]
 
 
+# Behind -m slow (46 s): tests/test_fit_shadow.py's deep cup checks the same window at the
+# fit, in the suite; this is its end-to-end run through a render and the command.
+@pytest.mark.slow
 def test_a_deep_cup_under_a_low_sun_is_right_with_its_elevation(capsys, tmp_path):
     """model/scenes/sun-deep.toml (after issue 13's independent render): the rim's shadow
     hides the first two orders and part of the third. The light's 3D window
