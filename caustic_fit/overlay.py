@@ -18,6 +18,8 @@ from caustic_fit.pipeline.estimate import data_frame_px, px_per_unit
 __all__ = ["BOUNCE_COLORS", "display_image", "draw_fit", "draw_ridges"]
 
 BOUNCE_COLORS = ((0, 165, 255), (255, 0, 255), (255, 255, 0), (0, 255, 255), (255, 128, 0))
+# BGR: the wall's foot as an oblique view's plane map draws it (the rectified outline)
+RECTIFIED_COLOR = (60, 200, 60)
 
 
 def display_image(lum):
@@ -53,7 +55,8 @@ def _runs(px, ok):
 
 
 def draw_fit(path, pf, samples=2000):
-    """Write the overlay PNG: the photo, the outline (grey), the fitted caustics per bounce
+    """Write the overlay PNG: the photo, the outline (grey), in an oblique view the wall's
+    foot through the plane map (green, ``RECTIFIED_COLOR``), the fitted caustics per bounce
     (orange, magenta, cyan, ...), the ridge points coloured by residual (green at 0, red
     at 3 noise widths and beyond) and the source (a cross, or an arrow toward it from the
     centre when it lies outside the picture or the light is parallel)."""
@@ -61,6 +64,13 @@ def draw_fit(path, pf, samples=2000):
     e = pf.outline
     cv2.ellipse(im, ((e.center[0], e.center[1]), (2 * e.axes[0], 2 * e.axes[1]), e.angle_deg),
                 (160, 160, 160), 1, cv2.LINE_AA)
+    if pf.plane_map.perspective is not None:
+        # seen at a tilt: the wall's foot through the plane map, the frame the caustics
+        # are drawn in (where it leaves the floor's edge, the map is off)
+        th = jnp.linspace(-jnp.pi, jnp.pi, 720, endpoint=False)
+        foot = pf.plane_map.to_image(np.asarray(pf.wall.point(th), float))
+        cv2.polylines(im, [np.round(foot * 16).astype(np.int32)], True, RECTIFIED_COLOR, 1,
+                      cv2.LINE_AA, 4)
     params, problem = pf.fit.params, pf.fit.problem
     model = caustics(pf.wall, params.source(pf.wall), jnp.asarray(theta_grid(samples)), pf.bounces)
     px = data_frame_px(params, problem, pf.plane_map, np.asarray(model.points))

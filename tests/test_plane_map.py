@@ -1,10 +1,12 @@
 """The plane's homography in oblique views (plane_homography) against the
 render's sidecar truth: its camera's ``plane_homography`` and intrinsics."""
 
+import cv2
 import numpy as np
 import pytest
 
 from caustic_fit import render, truth
+from caustic_fit.overlay import RECTIFIED_COLOR, draw_fit
 from caustic_fit.photo import outline
 from caustic_fit.photo.image import to_luminance
 from caustic_fit.photo.plane import PlaneMap, circle_poses, plane_homography, pose_homography
@@ -187,7 +189,8 @@ def test_a_thin_rim_seen_all_round_is_not_taken_for_the_floor():
         photo_ridges(lum, scene.wall, camera=cam)
 
 
-def test_estimate_source_without_a_camera_file_is_right_on_an_oblique_render(oblique_render):
+def test_estimate_source_without_a_camera_file_is_right_on_an_oblique_render(oblique_render,
+                                                                             tmp_path):
     """estimate-source on the 32 deg render, with its camera file and without: the lamp
     outside (from -120.26 deg, inverse_distance 0.288) within 0.5 deg (the population's
     bound for a light outside) and 2 sigmas, its inverse distance within 2 sigmas (the
@@ -202,8 +205,9 @@ def test_estimate_source_without_a_camera_file_is_right_on_an_oblique_render(obl
     scene, lum, doc = oblique_render
     settings = load_settings("estimate-source")
     cam = Camera(np.array(doc["camera"]["K"]), np.zeros(5), lum.shape[::-1])
-    docs = [estimate_photo(lum, scene.wall, settings, scene.bounces, camera=c).doc
+    fits = [estimate_photo(lum, scene.wall, settings, scene.bounces, camera=c)
             for c in (cam, None)]
+    docs = [pf.doc for pf in fits]
     for d in docs:
         s = d["source"]
         assert d["fit"]["converged"]
@@ -214,3 +218,16 @@ def test_estimate_source_without_a_camera_file_is_right_on_an_oblique_render(obl
     assert docs[1]["view"]["focal"]["origin"] == "two circles"
     assert docs[1]["view"]["tilt_deg"] == pytest.approx(32.0, abs=1.0)
     assert docs[1]["source"]["sigma"]["from_deg"] > docs[0]["source"]["sigma"]["from_deg"]
+    # The overlay draws the wall's foot through the map along the true floor's edge (the
+    # caustics and ridge points drawn after it cover some), and not elsewhere: at 0.7 R.
+    draw_fit(tmp_path / "fit.png", fits[1])
+    im = cv2.imread(str(tmp_path / "fit.png")).astype(int)
+    th = np.linspace(0, 2 * np.pi, 90, endpoint=False)
+    truth_map = PlaneMap(np.asarray(doc["camera"]["plane_homography"]), "truth")
+
+    def green_along(radius):
+        uv = truth_map.to_image(radius * np.stack([np.cos(th), np.sin(th)], -1))
+        return np.mean([np.abs(im[int(v) - 1:int(v) + 2, int(u) - 1:int(u) + 2].reshape(-1, 3)
+                               - RECTIFIED_COLOR).sum(axis=1).min() < 60 for u, v in uv])
+
+    assert green_along(40.0) > 0.75 and green_along(28.0) < 0.2
