@@ -63,7 +63,8 @@ from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.plane import circle_poses
 
 __all__ = ["NO_OUTLINE", "SECTORS", "WORK_PX", "batch_coverage", "bright_arc", "choose_plane",
-           "edge_points", "find_outline", "find_outlines", "inner_band_edge", "normal_edges",
+           "edge_points", "ellipse_params", "find_outline", "find_outlines", "inner_band_edge",
+           "normal_edges",
            "ransac_candidates", "refine", "seam_below_rim", "seen_all_round"]
 
 WORK_PX = 800  # the longest side of the copy the RANSAC search runs on
@@ -213,11 +214,16 @@ def _chain_fits(pts, lab, min_size=60):
         (cu, cv), (w, h), ang = cv2.fitEllipse(pts[order[s:s + m]].astype(np.float32))
         if not (np.isfinite(w) and np.isfinite(h)) or min(w, h) <= 0:
             continue
-        e = ImageEllipse.from_cv(((cu, cv), (w, h), ang))
-        out.append((e.center[0], e.center[1], e.axes[0], e.axes[1], math.radians(e.angle_deg)))
-    if not out:
-        return None
-    return [np.array(z, float) for z in zip(*out)]
+        out.append(ImageEllipse.from_cv(((cu, cv), (w, h), ang)))
+    return ellipse_params(out) if out else None
+
+
+def ellipse_params(ells):
+    """The arrays (u0, v0, a, b, t) (K,) of K ``ImageEllipse``s (t in rad), as
+    ``batch_coverage`` takes them."""
+    return [np.array(z, float) for z in zip(*[
+        (e.center[0], e.center[1], e.axes[0], e.axes[1], math.radians(e.angle_deg))
+        for e in ells])]
 
 
 def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_coverage=0.25):

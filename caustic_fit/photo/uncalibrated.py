@@ -25,7 +25,7 @@ from scipy.optimize import least_squares
 
 from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.focal import Focal, intrinsics
-from caustic_fit.photo.outline import batch_coverage, edge_points, normal_edges
+from caustic_fit.photo.outline import batch_coverage, edge_points, ellipse_params, normal_edges
 from caustic_fit.photo.plane import circle_image, circle_poses
 from caustic_fit.stats import correlation_factor
 
@@ -41,15 +41,13 @@ EDGE_BIAS_PX = 0.1
 class CoaxialFloor:
     """The floor found below a wall's top: its ``ImageEllipse``, the top's refitted with
     it, the ``Focal`` (origin "two circles", or "camera file" with sigma 0) and the depth
-    below the top (length units) with its sigma. For a floor given in the top's place
-    (negative depths), ``floor`` is the top found above it and ``top`` the floor
-    refitted."""
+    below the top (length units). For a floor given in the top's place (negative
+    depths), ``floor`` is the top found above it and ``top`` the floor refitted."""
 
     floor: ImageEllipse
     top: ImageEllipse
     focal: Focal
     depth: float
-    depth_sigma: float
 
 
 def _pose(top, log_f, K0, R, k):
@@ -189,10 +187,7 @@ def coaxial_floor(lum, top: ImageEllipse, wall, focal: Focal | np.ndarray, depth
             except ValueError:  # no pose at this focal length (circle_poses)
                 continue
             ells = [circle_image(K, centre - h * up, up, R, n=90) for h in depths]
-            params = [np.array(v, float) for v in zip(*[
-                (e.center[0], e.center[1], e.axes[0], e.axes[1], math.radians(e.angle_deg))
-                for e in ells])]
-            score = batch_coverage(params, pts, grad, tol, 1.0)
+            score = batch_coverage(ellipse_params(ells), pts, grad, tol, 1.0)
             i = int(np.argmax(score))
             if score[i] > best[0]:
                 best = (float(score[i]), (np.array([log_f, depths[i]]), k))
@@ -205,5 +200,4 @@ def coaxial_floor(lum, top: ImageEllipse, wall, focal: Focal | np.ndarray, depth
     theta, ref, cov = fitted
     f = math.exp(theta[0])
     found = Focal(f, f * math.sqrt(cov[0, 0]), "camera file" if held else "two circles")
-    return CoaxialFloor(_floor_image(ref, theta, K0, R, k), ref, found, float(theta[1]),
-                        math.sqrt(cov[1, 1]))
+    return CoaxialFloor(_floor_image(ref, theta, K0, R, k), ref, found, float(theta[1]))

@@ -35,7 +35,13 @@ from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.focal import Focal
 from caustic_fit.photo.plane import plane_homography
 from caustic_fit.photo.ridges import wall_band_px
-from caustic_fit.pipeline.measure import Measurement, measure, outline_turn_sigma, px_per_unit
+from caustic_fit.pipeline.measure import (
+    Measurement,
+    measure,
+    outline_turn_sigma,
+    px_per_unit,
+    visible_disc,
+)
 from caustic_fit.pipeline.settings import Settings
 from caustic_fit.specs import wall_to_dict
 
@@ -142,7 +148,7 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
     measured = time.perf_counter()
     scale = px_per_unit(m.plane_map)
     options = dataclasses.replace(fit_options(settings, wall, scale, outline_turn_sigma(m, wall)),
-                                  visible=m.visible)
+                                  visible=visible_disc(m.plane_map))
     res = fit_source(m.points, wall, bounces, options)
     d = res.distances * scale
     inlier = np.abs(d) <= settings.robust.scale * float(wall.mean_radius()) * scale

@@ -77,8 +77,9 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
             outline's centre, or an outline of a circular wall that is not round) is
             mapped by the plane's homography (``plane.plane_homography``) with the
             camera's intrinsics, or without a camera with a focal length read from the
-            floor and the wall's top (``photo.focal``; the map keeps it, as
-            ``PlaneMap.focal``); a top-down view by an affine map.
+            floor and the wall's top (``photo.uncalibrated``; the map keeps it, in
+            ``PlaneMap.perspective``), or affinely where nothing gives the focal length;
+            a top-down view by an affine map.
         correct_bias: as in ``extract_ridges``.
         options: the ``RidgeOptions`` of ``extract_ridges`` (min_length, rel_low, ...).
 
@@ -121,15 +122,15 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
             outline, top, focal = _floor_and_top(lum, outline, rim, wall, known, given)
         else:  # plane_homography refuses it, saying why
             top, focal = rim, Focal(float(camera.K[0, 0]), 0.0, "camera file")
-        K = camera.K if camera is not None else intrinsics(focal.f_px, lum.shape)
-        view = Perspective(np.asarray(K, float), focal, top or rim,
-                           0.0 if camera is not None else PRINCIPAL_SIGMA * lum.shape[1])
         if focal.origin == "phone prior":
-            # Nothing measured or recorded the focal length: a guessed perspective
-            # distorts the map more than the affine map of a distant view does (the
-            # third-party renders of benchmarks/bench_photos.py).
+            # Nothing measured or recorded the focal length: a guessed perspective moved
+            # the third-party renders' answers (benchmarks/bench_photos.py); the affine
+            # map of a distant view stays, as before.
             pmap = plane_map(outline, wall)
         else:
+            K = camera.K if camera is not None else intrinsics(focal.f_px, lum.shape)
+            view = Perspective(np.asarray(K, float), focal, top or rim,
+                               0.0 if camera is not None else PRINCIPAL_SIGMA * lum.shape[1])
             pmap = dataclasses.replace(plane_homography(outline, wall, K, view.top),
                                        perspective=view)
     elif not isinstance(wall, (Circle, Ellipse)):
@@ -215,15 +216,12 @@ class Measurement:
         ridges: the ``Ridges`` found inside the outline (pixels).
         points: (P, 2) ridge points in the cavity frame, length units (thinned to at
             most ``settings.extraction.max_points``).
-        visible: (x, y, radius) of the disc of the plane the photo shows, cavity frame,
-            length units (``visible_disc``), or None for all of it.
     """
 
     outline: ImageEllipse
     plane_map: PlaneMap
     ridges: Ridges
     points: np.ndarray
-    visible: tuple | None = None
 
 
 def visible_disc(pmap: PlaneMap) -> tuple | None:
@@ -232,8 +230,9 @@ def visible_disc(pmap: PlaneMap) -> tuple | None:
     A floor point shows where its sight line leaves through the wall's top, so the part
     seen is the top circle's image carried onto the plane by the map: a circle again
     (a central projection between parallel planes is a similarity), fitted here (Kasa's
-    algebraic fit, exact on a circle), less the ridge mask's band along the top. None for
-    a view with no wall's top (a top-down view shows the whole floor).
+    algebraic fit, exact on a circle), the top shrunk first by the wall band the floor's
+    outline loses (``ridges.wall_band_px``). None for a view with no wall's top (a
+    top-down view shows the whole floor).
     """
     top = pmap.perspective.top if pmap.perspective is not None else None
     if top is None:
@@ -278,7 +277,7 @@ def measure(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Setting
     keep = np.arange(len(points))
     if len(points) > ex.max_points:  # evenly thinned, so the fit's cost stays bounded
         keep = np.linspace(0, len(points) - 1, ex.max_points).round().astype(int)
-    return Measurement(ellipse, pmap, r, points[keep], visible_disc(pmap))
+    return Measurement(ellipse, pmap, r, points[keep])
 
 
 # px: the second harmonic that the outline's edges may carry beyond their noise (the
