@@ -59,7 +59,8 @@ def test_no_coverage_is_charged_where_the_photo_does_not_show_the_plane():
     assert 0.2 < seen.mean() < 0.8  # the disc hides part of the caustic
     rng = np.random.default_rng(7)
     part = clean[seen]
-    points = part[rng.choice(len(part), 400, replace=False)] + rng.normal(0, 0.3, (400, 2))
+    # 600 points, as above: the same padded size shares the compiled solver
+    points = part[rng.choice(len(part), 600, replace=False)] + rng.normal(0, 0.3, (600, 2))
     zero = np.zeros(())
     params = fit.SourceParams(np.asarray(0.8), np.asarray(1.6), np.zeros(2), zero, zero, zero)
     gaps = {}

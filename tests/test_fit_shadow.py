@@ -22,6 +22,10 @@ from caustic_fit.pipeline.estimate import COMPARABLE_CHI2, ambiguity_checked
 from caustic_fit.render import parse_scene
 from caustic_fit.truth import lit_flags
 
+# Minutes of compiling from a cold cache (the shadowed solvers of three bounces): the
+# default suite keeps the lit window's own tests (tests/test_lit.py).
+pytestmark = pytest.mark.slow
+
 R = 40.0
 BASE = {"cavity": {"kind": "circle", "radius": R}, "optics": {"reflectivity": 0.9},
         "camera": {"kind": "orthographic", "width": 800, "height": 800, "px_per_mm": 8.0}}
