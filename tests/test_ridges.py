@@ -2,22 +2,25 @@
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from caustic_fit import cli, render, truth
 from caustic_fit.photo.image import to_luminance
 from caustic_fit.photo.outline import ImageEllipse
 from caustic_fit.photo.ridges import RidgeOptions, extract_ridges, wall_band_px
-from tests.synthetic.ridges_roundtrip import evaluate, summary
+from tests.synthetic.ridges_roundtrip import evaluate, summary, true_bounds
 
 
-def scene_render(psf, read_noise=0.01):
+def scene_render(psf, read_noise=0.01, full_well=20000.0):
+    """(linear luminance, sidecar) of the test scene at PSF sigma ``psf`` px; the same rays
+    whatever the sensor's noise (the render's seed)."""
     data = {
         "cavity": {"kind": "circle", "radius": 40.0},
         "source": {"kind": "point", "x": 12.0, "y": 6.0, "height": 30.0},
         "optics": {"reflectivity": 0.9, "bounces": 2}, "scene": {"wall_height": 70.0},
         "camera": {"kind": "orthographic", "width": 400, "height": 400, "px_per_mm": 4.5},
         "sensor": {"psf_sigma_px": psf, "bit_depth": 16, "exposure": 0.15,
-                   "full_well": 20000.0, "read_noise": read_noise},
+                   "full_well": full_well, "read_noise": read_noise},
         "render": {"rays": 16_000_000, "seed": 3}}
     scene = render.parse_scene(data)
     res = render.render(scene)
@@ -188,3 +191,23 @@ def test_noisy_photo_keeps_its_caustic(monkeypatch):
     print(adaptive, fixed)
     assert fixed["coverage"] < 0.15
     assert adaptive["coverage"] >= 0.35 and adaptive["median"] <= 0.4
+
+
+def test_ridge_errors_at_4_percent_noise_are_near_the_cramer_rao_bound():
+    """Issue 13: at 4% read noise (PSF 1.2 px) the points' errors over the bound of their
+    own profile (``true_bounds``) have a median within 1.5x and a 90th percentile within
+    2x of a Gaussian's at the bound (0.674 and 1.645); benchmarks/bench_ridge_crb.py
+    prints 1.24x and 1.36x, and the other PSFs and noise levels."""
+    clean, doc = scene_render(1.2, read_noise=0.0, full_well=0.0)
+    noisy, _ = scene_render(1.2, read_noise=0.04)
+    t = doc["outline"]["plane"]["ellipse"]
+    e = ImageEllipse.make(t["center_px"], t["semi_axes_px"], t["angle_deg"])
+    band = wall_band_px(e)
+    points = extract_ridges(noisy, e.mask(noisy.shape, band)).points
+    ev = evaluate(points, doc, band)
+    true_p, bound = true_bounds(clean, noisy, doc)
+    keep = ev["clean"]
+    z = ev["dist"][keep] / bound[cKDTree(true_p).query(points[keep])[1]]
+    assert keep.sum() > 200
+    assert np.median(z) <= 1.5 * 0.674
+    assert np.percentile(z, 90) <= 2 * 1.645

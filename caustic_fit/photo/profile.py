@@ -10,12 +10,16 @@ x0) and the reflectivity fit (``caustic_fit.fit.reflectivity``) use this model.
 
 g is tabulated once on a fine uniform grid (scipy's ``pbdv`` is slow on large arrays)
 and interpolated linearly.
+
+``position_bound`` is the Cramer-Rao bound of a profile's position across its curve, the
+least standard error any unbiased estimator from those samples can have: what the ridge
+extractor's points are measured against (``benchmarks/bench_ridge_crb.py``).
 """
 
 import numpy as np
 from scipy.special import pbdv
 
-__all__ = ["PEAK_OFFSET", "caustic_profile"]
+__all__ = ["PEAK_OFFSET", "caustic_profile", "position_bound"]
 
 PEAK_OFFSET = 0.765  # argmax of g, in units of sigma: the bias of an uncorrected ridge point
 
@@ -57,3 +61,33 @@ def caustic_profile(t):
     x *= _DG.take(i)
     x += _G.take(i)
     return x[()]
+
+
+def position_bound(profile, slope, noise):
+    """The Cramer-Rao bound of the position of line profiles, with a linear background and
+    the amplitude unknown too.
+
+    The samples are y_k = B0 + B1 tau_k + A f(tau_k - x0) + noise, independent with a
+    standard deviation ``noise``; at the truth the Fisher information of (B0, B1, A, x0)
+    has the columns 1, tau, f and -f'. The bound on x0 is noise / |r|, r the part of f'
+    orthogonal to the other three (the nuisances take the rest of its information).
+
+    Arguments:
+        profile: (N, T) the noise-free profiles f at T positions tau across each curve
+            (any shape of profile: a fold's, a Gaussian line's), brightness units.
+        slope: (N, T) their derivatives df/dtau there, brightness per px.
+        noise: () or (N,) standard deviation of one sample, brightness units.
+
+    Returns:
+        (N,) float64 bound on the standard error of x0, px; inf where the profile gives no
+        information on its position (a flat one).
+    """
+    f = np.atleast_2d(np.asarray(profile, np.float64))
+    d = np.atleast_2d(np.asarray(slope, np.float64))
+    tau = np.arange(f.shape[1], dtype=np.float64) - (f.shape[1] - 1) / 2
+    nuisance = np.stack([np.ones_like(f), np.broadcast_to(tau, f.shape), f], axis=-1)
+    q, _ = np.linalg.qr(nuisance)  # (N, T, 3), orthonormal columns per profile
+    r = d - np.einsum("ntk,nk->nt", q, np.einsum("ntk,nt->nk", q, d))
+    norm = np.sqrt(np.einsum("nt,nt->n", r, r))
+    with np.errstate(divide="ignore"):
+        return np.where(norm > 0, np.asarray(noise, np.float64) / norm, np.inf)

@@ -4,10 +4,14 @@ The reference is the renderer's ground truth (``caustic_fit.truth``: the model's
 curves in pixels, flagged lit and visible), never the extractor itself.
 """
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from caustic_fit.photo.profile import position_bound
+
 EXCLUDE_PX = 5.0  # cusps and crossings: the 1D fold profile does not hold there
+HALF_WIDTH = 9  # px: the extractor's widest profile window (photo.ridges._fit_profiles)
 
 
 def _densify(p, step=0.05):
@@ -124,3 +128,33 @@ def summary(result):
         "within3": float(np.mean(d <= 3.0)) if len(d) else 0.0,
         "coverage": float(result["coverage"]),
     }
+
+
+def sample(img, p, n, tau):
+    """img (H, W) at p + tau n (p, n (M, 2); tau (T,) px), bicubic: (M, T) float64."""
+    q = (p[:, None, :] + tau[None, :, None] * n[:, None, :]).astype(np.float32)
+    return cv2.remap(img, q[..., 0], q[..., 1], cv2.INTER_CUBIC,
+                     borderMode=cv2.BORDER_REFLECT).astype(np.float64)
+
+
+def true_bounds(clean, noisy, sidecar):
+    """The true caustic points (M, 2) px (every 10th of ``truth_curves``, 0.5 px apart) and
+    the Cramer-Rao bound (M,) px of each one's position (``position_bound``): its own
+    noise-free profile, ``clean`` sampled along the true normal 1 px apart over
+    +-HALF_WIDTH, the slope by central differences; the noise the local standard
+    deviation of ``noisy`` less ``clean`` (both (H, W) linear luminance of the same rays)."""
+    pts, nrm = [], []
+    for _, q, _ in truth_curves(sidecar):
+        t = np.gradient(q, axis=0)
+        t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
+        pts.append(q[::10])
+        nrm.append(np.stack([-t[::10, 1], t[::10, 0]], axis=1))
+    p, n = np.concatenate(pts), np.concatenate(nrm)
+    tau = np.arange(-HALF_WIDTH, HALF_WIDTH + 1, dtype=np.float64)
+    h = 0.25
+    f = sample(clean, p, n, tau)
+    slope = (sample(clean, p, n, tau + h) - sample(clean, p, n, tau - h)) / (2 * h)
+    var = cv2.GaussianBlur((noisy - clean) ** 2, (0, 0), 3.0)
+    u = np.clip(np.round(p).astype(int), 0, np.array(clean.shape[::-1]) - 1)
+    noise = np.sqrt(var[u[:, 1], u[:, 0]].astype(np.float64))
+    return p, position_bound(f, slope, noise)
