@@ -352,6 +352,36 @@ class Fourier(AbstractWall):
             h = h + self.c[j] * ck + self.s[j] * sk
         return h
 
+    def _support_and_slope(self, theta):
+        h, h1, _ = self._closed_form(theta)
+        return h, h1
+
+    def _closed_form(self, theta):
+        """(h, h', (cos theta, sin theta)) of the posed wall at ``theta``, from one cosine
+        and one sine of theta: the generic forms (forward-mode derivatives of ``support``)
+        evaluate the trigonometry of theta and of theta - rotation several times over, on
+        every ray. (h'' stays the generic derivative of this: a closed form of it inside
+        the exit solve's loop made the tracing of three bounces 3x slower,
+        benchmarks/bench_caustic.py.)"""
+        c, s = jnp.cos(theta), jnp.sin(theta)
+        cr, sr = jnp.cos(self.pose.rotation), jnp.sin(self.pose.rotation)
+        # cos and sin of phi = theta - rotation, then of k phi by the angle-addition
+        # recurrence (a few ulps per order)
+        c1, s1 = c * cr + s * sr, s * cr - c * sr
+        ck, sk = c1, s1
+        even = odd = 0.0 * theta
+        for j in range(self.c.shape[0]):
+            ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
+            even = even + self.c[j] * ck + self.s[j] * sk
+            odd = odd + (j + 2) * (self.s[j] * ck - self.c[j] * sk)
+        cx, cy = self.pose.center[0], self.pose.center[1]
+        # the centre's part: centre . n and its slope
+        return self.r0 + even + c * cx + s * cy, odd + c * cy - s * cx, (c, s)
+
+    def point(self, theta):
+        h, h1, (c, s) = self._closed_form(theta)
+        return jnp.stack([h * c - h1 * s, h * s + h1 * c], axis=-1)
+
     def _convexity_samples(self):
         # rho is a trigonometric polynomial of order K: 64 samples per order find its
         # minimum to well under 1e-3 of its range.
