@@ -74,7 +74,9 @@ def test_a_fit_that_runs_out_of_steps_is_reported_not_converged(capsys, photo, t
     assert code == 1
     assert "did not converge" in err and "maximum number of steps" in err
     assert "raise it in the pipeline settings" in err  # what to do
+    assert "--outline" in err  # the outline was searched for: it may be the wrong one
     doc = json.loads(out.read_text())
+    assert doc["outline"]["by_hand"] is False
     assert doc["fit"]["converged"] is False and "maximum number of steps" in doc["fit"]["message"]
 
 

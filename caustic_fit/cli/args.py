@@ -10,14 +10,15 @@ from caustic_fit.config import over_limit
 from caustic_fit.errors import InputError
 from caustic_fit.render.scene import MAX_RAYS
 
-__all__ = ["PROG", "Parser", "add_photo_options", "check_output", "finite_float",
+__all__ = ["OUTLINE_HINT", "PROG", "Parser", "add_photo_options", "check_output", "finite_float",
            "float_at_least", "hint", "int_at_least", "message", "ray_count", "unit_interval"]
 
 PROG = "caustic-fit"
 
 
 # What the command line adds to a library error (by the error's class): the flag that
-# mends it.
+# mends it; and to a fit that did not converge on an outline the photo was searched for.
+OUTLINE_HINT = " (if the outline found is wrong, give it with --outline cx,cy,a,b,angle_deg)"
 _HINTS = {"OutlineNotFound": " with --outline cx,cy,a,b,angle_deg",
           "NoRidgesFound": " (if the outline found is wrong, give it with --outline "
                            "cx,cy,a,b,angle_deg; if the photo shows other orders, try "

@@ -15,7 +15,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from caustic_fit.cli.args import PROG, hint, message
+from caustic_fit.cli.args import OUTLINE_HINT, PROG, hint, message
 from caustic_fit.errors import InputError, RunError
 
 __all__ = ["BatchProgress", "each_photo", "exit_code", "progress_bar", "report_failure"]
@@ -118,8 +118,10 @@ def report_failure(doc):
     elif doc["fit"].get("ambiguous"):
         print(f"{PROG}: failed: {photo}: {doc['fit']['message']}", file=sys.stderr)
     else:
-        print(f"{PROG}: failed: {photo}: the fit did not converge: "
-              f"{doc['fit']['message']}", file=sys.stderr)
+        # the fit may have run on a wrong outline: the one flag that mends that
+        found = not (doc.get("outline") or {}).get("by_hand", True)
+        print(f"{PROG}: failed: {photo}: the fit did not converge: {doc['fit']['message']}"
+              + (OUTLINE_HINT if found else ""), file=sys.stderr)
 
 
 def each_photo(photos, work, what):

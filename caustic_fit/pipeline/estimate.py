@@ -164,6 +164,7 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
     if reflectivity and settings.reflectivity.enabled:
         refl = reflectivity_doc(lum, m, wall, res, bounces)
     doc = photo_doc(photo, m, wall, res, bounces, d, inlier, tau, refl)
+    doc["outline"]["by_hand"] = outline is not None
     doc["light_3d"] = finite_or_null(light_3d_doc(res, wall, rim_height, inlier))
     seconds = {"measure": measured - started, **res.seconds,
                "checks": fitted - measured - sum(res.seconds.values()),
