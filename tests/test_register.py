@@ -4,14 +4,15 @@ against the render's camera: the true map from the cavity frame to pixels."""
 import numpy as np
 import pytest
 
-from caustic_fit import render
+from caustic_fit import render, specs
 from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.image import to_luminance
 from caustic_fit.photo.outline import find_outlines
 from caustic_fit.photo.plane import footprint_ellipse, plane_map
 from caustic_fit.photo.register import register_wall
-from caustic_fit.pipeline import population
-from caustic_fit.pipeline.measure import photo_ridges
+from caustic_fit.pipeline import load_settings, measure, population
+from caustic_fit.pipeline.cavity import outline_wall
+from caustic_fit.pipeline.measure import photo_ridges, similarity_map
 from caustic_fit.truth import map_error
 
 
@@ -96,3 +97,19 @@ def test_register_holds_a_wall_whose_floor_is_half_lit():
     assert np.hypot(*(H[:2, 2] - np.asarray(cam.center))) <= 0.5
     assert abs(np.hypot(*H[:2, 0]) / float(cam.scale) - 1) <= 3e-3
     assert map_error(reg.plane_map, scene) <= 1.5
+
+
+def test_a_wall_to_be_fitted_is_mapped_by_its_outline_not_laid_onto_the_edges():
+    """fit-cavity's photos: the lobed wall is what is fitted, and the start it is given
+    (the outline's own ellipse as a Fourier wall) is no curve to lay onto the edges.
+    ``measure(..., similarity=True)`` maps the photo by the outline's ellipse (the
+    similarity map) and reads its ridges; laid onto the edges, the start found none along
+    half its length, and fit-cavity refused both of bench_fit_cavity's Fourier photos."""
+    scene = render.load_scene(render.scene_path("cavity/fourier-1"))
+    lum = to_luminance(render.render(scene, rays=4_000_000).image, gamma=scene.sensor["gamma"])
+    spec = specs.wall_from_spec(f"circle:radius={float(scene.wall.mean_radius())!r}")
+    outline, _ = find_outlines(lum)
+    start = outline_wall(outline, similarity_map(outline, spec), "fourier", 4)
+    m = measure(lum, start, load_settings("fit-cavity"), outline, similarity=True)
+    np.testing.assert_allclose(m.plane_map.H, similarity_map(outline, start).H)
+    assert len(m.points) > 200

@@ -64,7 +64,7 @@ def similarity_map(ellipse: ImageEllipse, wall: AbstractWall) -> PlaneMap:
 
 
 def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
-                 options=RidgeOptions()):
+                 options=RidgeOptions(), register=True):
     """Outline, plane map and ridges of one luminance image.
 
     Arguments:
@@ -82,6 +82,9 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
             a top-down view by an affine map.
         correct_bias: as in ``extract_ridges``.
         options: the ``RidgeOptions`` of ``extract_ridges`` (min_length, rel_low, ...).
+        register: lay a lobed wall's own curve onto the edges for the map (below); False
+            where the wall's shape is what is to be fitted (fit-cavity: its curve is only
+            a start, and the outline's ellipse maps the photo).
 
     Returns:
         (ellipse, plane_map, Ridges).
@@ -133,7 +136,7 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
                                0.0 if camera is not None else PRINCIPAL_SIGMA * lum.shape[1])
             pmap = dataclasses.replace(plane_homography(outline, wall, K, view.top),
                                        perspective=view)
-    elif not isinstance(wall, (Circle, Ellipse)):
+    elif register and not isinstance(wall, (Circle, Ellipse)):
         # An ellipse cannot follow a lobed wall, nor see how it is turned: the wall's own
         # curve laid onto the edges gives the map, and the outline is refitted to it.
         reg = register_wall(lum, wall, outline)
@@ -267,8 +270,10 @@ def measure(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Setting
             does not fit the outline.
     """
     ex = settings.extraction
+    # a wall whose shape is fitted is not known well enough to lay onto the edges
     ellipse, pmap, r = photo_ridges(lum, wall, outline, ex.correct_bias, camera,
-                                    RidgeOptions(min_length=ex.min_length_px))
+                                    RidgeOptions(min_length=ex.min_length_px),
+                                    register=not similarity)
     if similarity and pmap.kind == "affine":
         pmap = similarity_map(ellipse, wall)
     if len(r) < 10:
