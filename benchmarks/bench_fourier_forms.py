@@ -11,6 +11,7 @@ Usage: python benchmarks/bench_fourier_forms.py
 
 import subprocess
 import sys
+from pathlib import Path
 
 RUN = """
 import jax, jax.numpy as jnp
@@ -32,7 +33,7 @@ print(" ".join("%.3g" % best_rate(lambda: jax.block_until_ready(job(wall, src, t
 
 
 def rates(generic):
-    here = str(__import__("pathlib").Path(__file__).resolve().parent)
+    here = str(Path(__file__).resolve().parent)
     out = subprocess.run([sys.executable, "-c", "import sys\n" + RUN.format(here=here,
                                                                         generic=generic)],
                          capture_output=True, text=True, check=True).stdout.split()

@@ -8,7 +8,7 @@ error is its distance to the true lit caustic (the render's sidecar), at points 
 than 5 px from cusps and crossings.
 
 The bound at each true caustic point is that of its own noise-free profile
-(``tests/synthetic/ridges_roundtrip.true_bounds``, ``photo.profile.position_bound``):
+(``tests/synthetic/ridges_roundtrip.errors_in_bounds``, ``photo.profile.position_bound``):
 the clean image sampled along the true normal, 1 px apart over +-9 px (the extractor's
 widest window), its slope by central differences (bicubic), the linear background and
 the amplitude unknown too; the noise is the local standard deviation of the noisy image
@@ -30,14 +30,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the tests' helpers
 
 import caustic_fit  # noqa: E402
 from caustic_fit.photo.ellipse import ImageEllipse  # noqa: E402
 from caustic_fit.photo.ridges import extract_ridges, wall_band_px  # noqa: E402
-from tests.synthetic.ridges_roundtrip import evaluate, true_bounds  # noqa: E402
+from tests.synthetic.ridges_roundtrip import errors_in_bounds  # noqa: E402
 from tests.test_ridges import scene_render  # noqa: E402
 
 caustic_fit.configure()  # float64, one CPU device per core, the compile cache
@@ -60,15 +59,10 @@ def main():
         mask = e.mask(clean.shape, band)
         for read in args.noise:
             noisy, _ = scene_render(psf, read_noise=read)  # the same rays, with noise
-            true_p, bound = true_bounds(clean, noisy, sidecar)
             points = extract_ridges(noisy, mask).points
-            ev = evaluate(points, sidecar, band)
-            keep = ev["clean"]
-            err = ev["dist"][keep]
-            nearest = cKDTree(true_p).query(points[keep])[1]
-            z = err / bound[nearest]
+            err, z, bound = errors_in_bounds(points, sidecar, band, clean, noisy)
             print(f"{psf:>6.1f} {read:>6.2f} {len(err):>6d} {np.median(err):>9.3f} "
-                  f"{np.percentile(err, 90):>7.3f} {np.median(bound[nearest]):>8.3f} "
+                  f"{np.percentile(err, 90):>7.3f} {np.median(bound):>8.3f} "
                   f"{np.median(z):>8.2f} {np.median(z) / GAUSS_MEDIAN:>6.2f} "
                   f"{np.percentile(z, 90):>6.2f} {np.percentile(z, 90) / GAUSS_P90:>6.2f}")
     print("targets at 4% noise (issue 13): median z within 1.5x of 0.674, p90 z within 2x "

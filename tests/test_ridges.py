@@ -2,13 +2,12 @@
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 from caustic_fit import cli, render, truth
 from caustic_fit.photo.image import to_luminance
 from caustic_fit.photo.outline import ImageEllipse
 from caustic_fit.photo.ridges import RidgeOptions, extract_ridges, wall_band_px
-from tests.synthetic.ridges_roundtrip import evaluate, summary, true_bounds
+from tests.synthetic.ridges_roundtrip import errors_in_bounds, evaluate, summary
 
 
 def scene_render(psf, read_noise=0.01, full_well=20000.0):
@@ -204,10 +203,7 @@ def test_ridge_errors_at_4_percent_noise_are_near_the_cramer_rao_bound():
     e = ImageEllipse.make(t["center_px"], t["semi_axes_px"], t["angle_deg"])
     band = wall_band_px(e)
     points = extract_ridges(noisy, e.mask(noisy.shape, band)).points
-    ev = evaluate(points, doc, band)
-    true_p, bound = true_bounds(clean, noisy, doc)
-    keep = ev["clean"]
-    z = ev["dist"][keep] / bound[cKDTree(true_p).query(points[keep])[1]]
-    assert keep.sum() > 200
+    _, z, _ = errors_in_bounds(points, doc, band, clean, noisy)
+    assert len(z) > 200
     assert np.median(z) <= 1.5 * 0.674
     assert np.percentile(z, 90) <= 2 * 1.645

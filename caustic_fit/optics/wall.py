@@ -344,13 +344,18 @@ class Fourier(AbstractWall):
     def local_support(self, phi):
         # cos k phi and sin k phi by the angle-addition recurrence: one cos and one sin
         # instead of 2 (K - 1), with an error of a few ulps per order.
-        c1, s1 = jnp.cos(phi), jnp.sin(phi)
+        return self.r0 + self._orders(jnp.cos(phi), jnp.sin(phi))[0]
+
+    def _orders(self, c1, s1):
+        """The orders' sum and its slope, (sum c_k cos k phi + s_k sin k phi, its
+        derivative in phi), from cos phi and sin phi by the angle-addition recurrence."""
         ck, sk = c1, s1
-        h = self.r0 + 0.0 * phi
+        even = odd = 0.0 * c1
         for j in range(self.c.shape[0]):
             ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
-            h = h + self.c[j] * ck + self.s[j] * sk
-        return h
+            even = even + self.c[j] * ck + self.s[j] * sk
+            odd = odd + (j + 2) * (self.s[j] * ck - self.c[j] * sk)
+        return even, odd
 
     def _support_and_slope(self, theta):
         h, h1, _ = self._closed_form(theta)
@@ -360,20 +365,12 @@ class Fourier(AbstractWall):
         """(h, h', (cos theta, sin theta)) of the posed wall at ``theta``, from one cosine
         and one sine of theta: the generic forms (forward-mode derivatives of ``support``)
         evaluate the trigonometry of theta and of theta - rotation several times over, on
-        every ray. (h'' stays the generic derivative of this: a closed form of it inside
-        the exit solve's loop made the tracing of three bounces 3x slower,
-        benchmarks/bench_caustic.py.)"""
+        every ray. (h'' stays the generic derivative of this: in a try-out, not kept, a
+        closed form of it inside the exit solve's loop made three bounces 3x slower.)"""
         c, s = jnp.cos(theta), jnp.sin(theta)
         cr, sr = jnp.cos(self.pose.rotation), jnp.sin(self.pose.rotation)
-        # cos and sin of phi = theta - rotation, then of k phi by the angle-addition
-        # recurrence (a few ulps per order)
-        c1, s1 = c * cr + s * sr, s * cr - c * sr
-        ck, sk = c1, s1
-        even = odd = 0.0 * theta
-        for j in range(self.c.shape[0]):
-            ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
-            even = even + self.c[j] * ck + self.s[j] * sk
-            odd = odd + (j + 2) * (self.s[j] * ck - self.c[j] * sk)
+        # cos and sin of phi = theta - rotation by angle addition
+        even, odd = self._orders(c * cr + s * sr, s * cr - c * sr)
         cx, cy = self.pose.center[0], self.pose.center[1]
         # the centre's part: centre . n and its slope
         return self.r0 + even + c * cx + s * cy, odd + c * cy - s * cx, (c, s)

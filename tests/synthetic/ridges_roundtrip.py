@@ -158,3 +158,14 @@ def true_bounds(clean, noisy, sidecar):
     u = np.clip(np.round(p).astype(int), 0, np.array(clean.shape[::-1]) - 1)
     noise = np.sqrt(var[u[:, 1], u[:, 0]].astype(np.float64))
     return p, position_bound(f, slope, noise)
+
+
+def errors_in_bounds(points, sidecar, band, clean, noisy):
+    """The ridge points' errors (px) away from cusps and crossings (``evaluate``) and the
+    same over the bound at their nearest true point (``true_bounds``): (error, z,
+    bound) (K,) each."""
+    ev = evaluate(points, sidecar, band)
+    keep = ev["clean"]
+    true_p, bound = true_bounds(clean, noisy, sidecar)
+    at = bound[cKDTree(true_p).query(points[keep])[1]]
+    return ev["dist"][keep], ev["dist"][keep] / at, at
