@@ -16,6 +16,8 @@ bounds of issue 16 (lamp inside 2 px, azimuth 1 deg; at 10 deg 3 px and 2 deg) a
 share of errors within 2 sigmas.
 
 Usage: python benchmarks/bench_oblique.py [--per-cell 3] [--seed 16] [--rays 8000000]
+       [--pipeline light-3d] [--lights "lamp inside"] [--tilts 20 30]
+(--lights and --tilts pick cells; the scenes drawn are the same, as every cell is drawn.)
 """
 
 import argparse
@@ -25,7 +27,7 @@ import math
 import numpy as np
 
 import caustic_fit
-from caustic_fit.pipeline.population import R, _camera_of, judge
+from caustic_fit.pipeline.population import R, _camera_of, judge, light_error
 from caustic_fit.pipeline.roundtrip import estimated, rendered_photo, truth_of
 from caustic_fit.pipeline.settings import load_settings
 from caustic_fit.render import parse_scene
@@ -92,10 +94,14 @@ def main():
     ap.add_argument("--per-cell", type=int, default=1, help="scenes per tilt, offset, light")
     ap.add_argument("--seed", type=int, default=16)
     ap.add_argument("--rays", type=int, default=8_000_000)
+    ap.add_argument("--pipeline", default=None, help="pipeline settings override (light-3d)")
+    ap.add_argument("--lights", nargs="*", default=LIGHTS, choices=LIGHTS)
+    ap.add_argument("--tilts", nargs="*", type=float, default=TILTS)
     args = ap.parse_args()
-    settings = load_settings("estimate-source")
+    settings = load_settings("estimate-source", args.pipeline)
     rng = np.random.default_rng(args.seed)
     tally = collections.defaultdict(lambda: collections.defaultdict(list))
+    heights = []  # the light's height or elevation where the light's 3D window told it
     print(f"{'scene':<30} {'with camera':<26} {'map':>5} | {'without':<26} {'map':>5} "
           f"{'focal px':>14}  origin")
     for tilt in TILTS:
@@ -107,6 +113,8 @@ def main():
                     scene = parse_scene(tables)
                     camera = _camera_of(scene)
                     name = f"t{tilt:.0f}-pp{offset * 100:.0f}-{light.replace(' ', '_')}-{k}"
+                    if light not in args.lights or tilt not in args.tilts:
+                        continue
                     inside = light == "lamp inside"
                     out = [f"{name:<30}"]
                     # one render for both: the camera has no distortion to undo
@@ -118,6 +126,14 @@ def main():
                         status, err, z = judge(row, inside)
                         mp = f"{map_error(pf.plane_map, scene):>5.2f}" if pf else f"{'':>5}"
                         out.append(f"{errors_text(status, err, z, inside):<26} {mp}")
+                        le = light_error(row) if status != "refused" else None
+                        if le and "height_error" in le:
+                            heights.append(f"{name} {key}: lamp height {le['height_error']:+.1%}"
+                                           f" +- {le['height_sigma']:.1%}")
+                        elif le and "elevation_error_deg" in le:
+                            heights.append(f"{name} {key}: sun elevation "
+                                           f"{le['elevation_error_deg']:+.2f} +- "
+                                           f"{le['elevation_sigma_deg']:.2f} deg")
                         if key == "none":
                             view = pf.doc["view"] if pf else None
                             fo = view and view["focal"]
@@ -137,6 +153,10 @@ def main():
         print(f"tilt {tilt:>4.0f}  pp +{offset * 100:.0f}%  {key:<6}  "
               f"{len(by['right'])}/{len(by['imprecise'])}/{len(by['refused'])}/"
               f"{len(by['wrong'])} of {n};  in bounds {inb}/{n};  2 sigma {two}/{len(marks)}")
+    if heights:
+        print("\nThe light's 3D report against the truth (issue 13: lamp height within 5%, "
+              "elevation within 2 deg):")
+        print("\n".join(heights))
 
 
 if __name__ == "__main__":

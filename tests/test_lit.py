@@ -17,7 +17,7 @@ import reference_lit as ref
 
 from caustic_fit import Circle, Ellipse, Pose, Source, caustics
 from caustic_fit.optics.caustic import theta_grid
-from caustic_fit.optics.lit import height_of, lit_weight, shadow_of, window
+from caustic_fit.optics.lit import height_of, lit_weight, shadow_of, window, window_edges
 
 R = 1.0
 CIRCLE = (Circle(R), {"kind": "circle", "radius": R, "cx": 0.0, "cy": 0.0, "rotation": 0.0})
@@ -82,6 +82,42 @@ def test_window_matches_3d_rays(case):
     assert disagree == 0
 
 
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_window_edges_are_where_the_3d_rays_stop_landing(case):
+    """Each order's edges (where its light starts and stops landing along a ray's
+    segment) at the reference's nearest and farthest landing of that order, and none
+    where the reference's landings reach the segment's ends (or no ray lands). A lamp
+    below the rim has none: nothing clips its rays (the reference's own last landings
+    there are those of its nearly level rays, as far apart as its steps leave them)."""
+    (wall, wall_dict), light, W = CASES[case]
+    source, shadow = _model(wall, light, W)
+    theta1 = theta_grid(90)
+    c = caustics(wall, source, theta1, BOUNCES)
+    pts, ok = (np.asarray(v) for v in window_edges(c, window(wall, source, c), shadow))
+    if not np.isfinite(shadow):
+        assert not ok.any()
+        return
+    hits, dirs, chord = (np.asarray(v) for v in (c.hits, c.directions, c.chord))
+    # the edge's distance along its segment, from the points themselves
+    s = np.einsum("enmd,nmd->enm", pts - hits[None], dirs)
+    compared = 0
+    for j in np.flatnonzero(np.asarray(c.lit)):
+        truth = ref.landings(wall_dict, light, W, float(theta1[j]), BOUNCES)
+        for k in range(BOUNCES):
+            if truth[k] is None:
+                assert not ok[:, k, j].any(), (j, k)
+                continue
+            for e, end, inner in ((0, truth[k][1], truth[k][1] < chord[k, j] - TOL),
+                                  (1, truth[k][0], truth[k][0] > TOL)):
+                if min(abs(end), abs(end - chord[k, j])) < TOL:
+                    continue  # an end that close to the segment's own is not told apart
+                assert ok[e, k, j] == inner, (j, k, e)
+                if inner:
+                    assert s[e, k, j] == pytest.approx(end, abs=TOL)
+                    compared += 1
+    assert compared > 10
+
+
 @pytest.mark.parametrize("q, height, elevation", [(0.0, None, 0.3), (0.0, None, 1.2),
                                                    (1.6, 90.0, None), (0.4, 150.0, None)])
 def test_shadow_and_height_invert_each_other(q, height, elevation):
@@ -103,14 +139,17 @@ def test_shadow_of_a_lamp_below_the_rim_is_unbounded():
                                     Source.point(2.0, 1.0), Source.point(R, 0.0)])
 def test_lit_weight_gradient_is_finite(source):
     """Parallel light, lamps inside and outside, and a lamp on the wall itself (where the
-    first chord and the path vanish): the weight's gradient in the source and in the
-    shadow is finite everywhere."""
+    first chord and the path vanish): the weight's gradient and the window edges' in the
+    source and in the shadow are finite everywhere."""
     theta1 = jnp.asarray(theta_grid(64))
 
     def total(xyw, log_shadow):
         s = Source(xyw)
         c = caustics(CIRCLE[0], s, theta1, 2)
-        return jnp.sum(lit_weight(window(CIRCLE[0], s, c), jnp.exp(log_shadow), 0.01))
+        win = window(CIRCLE[0], s, c)
+        edges, ok = window_edges(c, win, jnp.exp(log_shadow))
+        return (jnp.sum(lit_weight(win, jnp.exp(log_shadow), 0.01))
+                + jnp.sum(jnp.where(ok[..., None], edges, 0.0)))
 
     g = jax.grad(total, argnums=(0, 1))(source.xyw, jnp.asarray(0.2))
     assert all(np.all(np.isfinite(np.asarray(v))) for v in g)

@@ -10,6 +10,12 @@ covariance: counted as data it biased q and made its sigma too small). Small cor
 of the outline's frame (shift, rotation, log scale) are fitted with priors weighted by
 the measured residual scale; the rotation is held for a circle, where it is the source
 azimuth again.
+
+With the light's 3D window (``FitProblem.shadowed``) each order is drawn only where 3D
+rays reach the plane, and the window's ends are drawn too: where an order's light stops
+landing (the rim's shadow in that light) it ends in a sharp edge, as bright as the
+caustic near it, which a photo shows as a ridge. A ridge point may lie on an edge; an
+edge with no ridge point along it costs nothing (far from the caustic it is faint).
 """
 
 import equinox as eqx
@@ -18,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from caustic_fit.optics.caustic import caustics, theta_grid
-from caustic_fit.optics.lit import lit_weight, window
+from caustic_fit.optics.lit import lit_weight, window, window_edges
 from caustic_fit.optics.numerics import dot, perp, safe_div, safe_sqrt
 from caustic_fit.optics.source import Source
 from caustic_fit.optics.wall import Circle
@@ -26,7 +32,7 @@ from caustic_fit.optics.wall import Circle
 __all__ = ["FRAME_FREE", "UNLIT_COST", "FitProblem", "SourceParams", "cauchy",
            "data_rows", "distances", "lit_weights", "make_problem",
            "nearest_orders", "noise_scale", "point_distances", "prior_rows", "residuals",
-           "rim_shadow_seen", "shadow_costs"]
+           "on_edges", "rim_shadow_seen", "shadow_costs"]
 
 # Frame flags (shift x, shift y, rotation, log scale): 1 free, 0 held.
 FRAME_FREE = (1.0, 1.0, 1.0, 1.0)
@@ -126,13 +132,33 @@ def cauchy(r, c):
 
 
 def _curve(params, problem, wall, theta1, margin=0.0):
-    """The model caustics on ``theta1``, their points moved into the data's frame, and
-    (N, M) the lit weight of each point (``lit_weights``; 1 unless ``shadowed``)."""
+    """The model curves on ``theta1`` in the data's frame: (points (C, M, 2), drawn
+    (C, M), lit (C, M), covered (C, M)). Without ``shadowed`` the curves are the N
+    bounces' caustics, lit 1 and each drawn sample to be covered by a ridge point; with
+    it the caustics with their lit weights (``lit_weights``), then the N orders' edges
+    where their window closes and the N where it opens (``window_edges``, lit 1, not
+    to be covered): C = 3 N. Row c is of order c % N + 1."""
     source = params.source(wall)
     model = caustics(wall, source, theta1, problem.bounces)
-    weight = lit_weights(params, problem, model, wall, margin) if problem.shadowed else 1.0
-    return eqx.tree_at(lambda c: c.points, model,
-                       params.to_data_frame(model.points, problem.frame_free)), weight
+    points = params.to_data_frame(model.points, problem.frame_free)
+    if not problem.shadowed:
+        return points, model.drawn, jnp.ones(model.drawn.shape), model.drawn
+    weight = lit_weights(params, problem, model, wall, margin)
+    edges, ok = window_edges(model, window(wall, source, model), _shadow(params, problem))
+    n, m = model.drawn.shape
+    edges = params.to_data_frame(edges.reshape(2 * n, m, 2), problem.frame_free)
+    ok = ok.reshape(2 * n, m)
+    return (jnp.concatenate([points, edges]), jnp.concatenate([model.drawn, ok]),
+            jnp.concatenate([weight, jnp.ones(ok.shape)]),
+            jnp.concatenate([model.drawn, jnp.zeros_like(ok)]))
+
+
+def _shadow(params, problem):
+    """The shadow p of ``params`` (without gradient where the problem holds it)."""
+    log_shadow = params.log_shadow
+    if problem.hold_shadow:
+        log_shadow = jax.lax.stop_gradient(log_shadow)
+    return jnp.exp(log_shadow)
 
 
 def lit_weights(params, problem, model, wall=None, margin=0.0):
@@ -142,10 +168,7 @@ def lit_weights(params, problem, model, wall=None, margin=0.0):
     by ``margin`` noise widths)."""
     wall = problem.wall if wall is None else wall
     width = 2 * jax.lax.stop_gradient(problem.noise)
-    log_shadow = params.log_shadow
-    if problem.hold_shadow:
-        log_shadow = jax.lax.stop_gradient(log_shadow)
-    return lit_weight(window(wall, params.source(wall), model), jnp.exp(log_shadow),
+    return lit_weight(window(wall, params.source(wall), model), _shadow(params, problem),
                       width, margin * width)
 
 
@@ -174,10 +197,10 @@ def distances(params, problem, wall=None, euclid=0.0):
     """
     wall = problem.wall if wall is None else wall
     points = problem.points
-    model, lit = _curve(params, problem, wall, problem.theta1)
-    n, m = model.drawn.shape
-    samples = jax.lax.stop_gradient(model.points).reshape(-1, 2)
-    drawn = model.drawn.reshape(-1)
+    curves, ok, lit, covered = _curve(params, problem, wall, problem.theta1)
+    n, m = ok.shape
+    samples = jax.lax.stop_gradient(curves).reshape(-1, 2)
+    drawn = ok.reshape(-1)
     # One (P, S) table of squared distances serves both nearest searches (point to curve
     # and, for the coverage term, curve to point); written per component, it is fused
     # with the two argmins rather than stored as a (P, S, 2) array (3-4x faster).
@@ -187,7 +210,6 @@ def distances(params, problem, wall=None, euclid=0.0):
     closest = jnp.argmin(gap2, axis=0)
     step = 2 * jnp.pi / m
     grid = samples.reshape(n, m, 2)
-    ok = model.drawn
     lit_now = jax.lax.stop_gradient(lit) if problem.shadowed else None
     nearest, t0 = _nearest_segment(points, grid, ok, problem, lit_now)
     k, j = nearest // m, nearest % m
@@ -203,13 +225,13 @@ def distances(params, problem, wall=None, euclid=0.0):
     foot = grid[k, j]
     theta_star = jax.lax.stop_gradient(problem.theta1[j] + t0 * step)
     theta_star = _second_step(params, problem, wall, k, theta_star, step)
-    exact, lit_exact = _curve(params, problem, wall, theta_star, POINT_MARGIN)
+    exact, exact_ok, lit_exact, _ = _curve(params, problem, wall, theta_star, POINT_MARGIN)
     rows = jnp.arange(points.shape[0])
-    refined = exact.points[k, rows]
-    use = exact.drawn[k, rows]
+    refined = exact[k, rows]
+    use = exact_ok[k, rows]
     normal = jax.lax.stop_gradient(perp(tangent))
     normal = safe_div(normal, safe_sqrt(dot(normal, normal))[:, None])
-    base = jnp.where(use[:, None], refined, model.points[k, j])
+    base = jnp.where(use[:, None], refined, curves[k, j])
     distance = dot(points - base, normal)
     # A drawn sample with no drawn neighbour has no tangent, hence no normal: the distance
     # to it is the Euclidean one (else it would be 0).
@@ -217,12 +239,12 @@ def distances(params, problem, wall=None, euclid=0.0):
     if not (isinstance(euclid, float) and euclid == 0.0):
         # The nearer of the refined point and the sample: a step that overshoots (a cusp,
         # where the tangent vanishes) never lengthens the distance.
-        sample = model.points[k, j]
+        sample = curves[k, j]
         d2 = jnp.minimum(dot(points - base, points - base), dot(points - sample, points - sample))
         distance = euclid * safe_sqrt(d2) + (1 - euclid) * distance
     distance = jnp.where(jnp.any(drawn), distance, 10 * problem.robust_scale)
-    gap = safe_sqrt(jnp.sum((model.points.reshape(-1, 2) - points[closest]) ** 2, axis=-1))
-    seen = drawn & _seen(model.points.reshape(-1, 2), problem)
+    gap = safe_sqrt(jnp.sum((curves.reshape(-1, 2) - points[closest]) ** 2, axis=-1))
+    seen = covered.reshape(-1) & _seen(curves.reshape(-1, 2), problem)
     coverage = jnp.where(seen, jnp.maximum(gap - 3 * problem.noise, 0.0), 0.0)
     if not problem.shadowed:
         return distance * problem.weight, coverage, jnp.zeros_like(distance)
@@ -273,11 +295,9 @@ def _second_step(params, problem, wall, k, theta, step):
     params, theta = jax.lax.stop_gradient((params, theta))
     h = step / 8
     rows = jnp.arange(theta.shape[0])
-    source = params.source(wall)
 
     def at(t):
-        pts = caustics(wall, source, t, problem.bounces).points[k, rows]
-        return params.to_data_frame(pts, problem.frame_free)
+        return _curve(params, problem, wall, t)[0][k, rows]
 
     x, tangent = at(theta), (at(theta + h) - at(theta - h)) / (2 * h)
     dtheta = safe_div(dot(problem.points - x, tangent), dot(tangent, tangent))
@@ -319,13 +339,15 @@ def data_rows(params, problem, wall=None, euclid=0.0):
 def shadow_costs(params, problem, log_shadows):
     """(S,) a chamfer cost of ``params`` for each of the light's shadows ``log_shadows``
     (S,), the rest of ``params`` as given (its own log_shadow unused): the ridge points'
-    Euclidean distances to the nearest lit model sample and the coverage gaps of the lit
-    samples, through the Cauchy transform, the coverage weighted as in ``residuals``.
+    Euclidean distances to the nearest lit model sample or window edge (``_curve``) and
+    the coverage gaps of the lit samples, through the Cauchy transform, the coverage
+    weighted as in ``residuals``.
 
     The caustics, their window and the table of point-sample distances are computed once
     for all S shadows, which change only which samples are lit: this is what lets the
     source fit's search scan the shadow finely (a window's edge moves by p R along a
-    ray's path per unit of p, a lit order only about 2 R long).
+    ray's path per unit of p, a lit order only about 2 R long); the edges move with the
+    shadow and are measured for each.
     """
     wall, points, c = problem.wall, problem.points, problem.robust_scale
     source = params.source(wall)
@@ -340,11 +362,18 @@ def shadow_costs(params, problem, log_shadows):
     coverage = cauchy(jnp.maximum(gap - 3 * problem.noise, 0.0), c) ** 2
     seen = _seen(samples, problem)
 
+    pad = jnp.where(problem.weight > 0, 0.0, jnp.inf)[:, None]
+
     def one(log_shadow):
         lit = drawn & (lit_weight(win, jnp.exp(log_shadow), problem.noise).reshape(-1) > 0.5)
-        near = jnp.min(jnp.where(lit[None], gap2, jnp.inf), axis=1)
-        d = jnp.where(jnp.any(lit), safe_sqrt(jnp.where(jnp.isfinite(near), near, 0.0)),
-                      10 * c)
+        edges, ok = window_edges(model, win, jnp.exp(log_shadow))
+        edges = params.to_data_frame(edges, problem.frame_free).reshape(-1, 2)
+        edge2 = ((points[:, :1] - edges[None, :, 0]) ** 2
+                 + (points[:, 1:] - edges[None, :, 1]) ** 2 + pad)
+        near = jnp.minimum(jnp.min(jnp.where(lit[None], gap2, jnp.inf), axis=1),
+                           jnp.min(jnp.where(ok.reshape(-1)[None], edge2, jnp.inf), axis=1))
+        d = jnp.where(jnp.any(lit) | jnp.any(ok),
+                      safe_sqrt(jnp.where(jnp.isfinite(near), near, 0.0)), 10 * c)
         return (jnp.sum(problem.weight * cauchy(d, c) ** 2)
                 + problem.coverage_weight * jnp.sum(jnp.where(lit & seen, coverage, 0.0)))
 
@@ -353,20 +382,44 @@ def shadow_costs(params, problem, log_shadows):
 
 @eqx.filter_jit
 def rim_shadow_seen(params, problem):
-    """Whether the ridges reach the near end of the light's window (the rim's shadow on
-    the plane): some lit, drawn sample with a ridge point within 3 noise widths of it
-    lies within 5 edge widths of path after the window opens. A light inside has no such
-    end (its window opens at the lamp)."""
+    """Whether the ridges show where the light's window ends: some lit, drawn sample
+    with a ridge point within 3 noise widths of it lies within 5 edge widths of path
+    after the window opens (the rim's shadow on the plane; a light inside has no such
+    end, its window opens at the lamp), or at least ``EDGE_POINTS`` ridge points lie on
+    the window's edges (``on_edges``), at either end."""
     wall = problem.wall
     source = params.source(wall)
     model = caustics(wall, source, problem.theta1, problem.bounces)
     win = window(wall, source, model)
     lo, _ = win.bounds(jnp.exp(params.log_shadow))
     _, coverage, _ = distances(params, problem)
+    n, m = model.drawn.shape
     seen = (model.drawn & (lit_weights(params, problem, model) > 0.5)
-            & (coverage.reshape(model.drawn.shape) == 0))
+            & (coverage[: n * m].reshape(n, m) == 0))
     near = (win.path - lo[None]) < 10 * problem.noise
-    return jnp.any(seen & near & (win.start > 0)[None])
+    return (jnp.any(seen & near & (win.start > 0)[None])
+            | (jnp.sum(on_edges(params, problem)) >= EDGE_POINTS))
+
+
+# Ridge points on a window's edge that show where it ends: one or two could be a caustic's
+# points near where it crosses the edge.
+EDGE_POINTS = 10
+
+
+def on_edges(params, problem):
+    """(P,) whether each ridge point's nearest drawn model curve is a window's edge
+    (``_curve``) and it lies within 3 noise widths of it; all False unless
+    ``shadowed``."""
+    if not problem.shadowed:
+        return jnp.zeros(problem.points.shape[0], bool)
+    curves, ok, lit, _ = _curve(params, problem, problem.wall, problem.theta1)
+    drawn = (ok & (lit > 0.5)).reshape(-1)
+    gap2 = (jnp.sum((problem.points[:, None] - curves.reshape(-1, 2)[None]) ** 2, axis=-1)
+            + jnp.where(drawn, 0.0, jnp.inf)[None])
+    nearest = jnp.argmin(gap2, axis=1)
+    rows = jnp.arange(problem.points.shape[0])
+    close = gap2[rows, nearest] < (3 * problem.noise) ** 2
+    return (problem.weight > 0) & close & (nearest // ok.shape[1] >= problem.bounces)
 
 
 @eqx.filter_jit
@@ -378,16 +431,15 @@ def point_distances(params, problem):
 
 @eqx.filter_jit
 def nearest_orders(params, problem):
-    """(P,) the bounce order (1..N) of the drawn model caustic nearest each ridge point
-    (0 where nothing is drawn)."""
-    model, lit = _curve(params, problem, problem.wall, problem.theta1)
-    samples = model.points.reshape(-1, 2)
-    drawn = model.drawn & (lit > 0.5) if problem.shadowed else model.drawn
-    model = eqx.tree_at(lambda c: c.drawn, model, drawn)
+    """(P,) the bounce order (1..N) of the drawn model caustic (or its window's edge)
+    nearest each ridge point (0 where nothing is drawn)."""
+    curves, ok, lit, _ = _curve(params, problem, problem.wall, problem.theta1)
+    samples = curves.reshape(-1, 2)
+    drawn = ok & (lit > 0.5)
     gap2 = (jnp.sum((problem.points[:, None] - samples[None]) ** 2, axis=-1)
-            + jnp.where(model.drawn.reshape(-1), 0.0, jnp.inf)[None])
-    order = jnp.argmin(gap2, axis=1) // model.drawn.shape[1] + 1
-    return jnp.where(jnp.any(model.drawn), order, 0)
+            + jnp.where(drawn.reshape(-1), 0.0, jnp.inf)[None])
+    order = jnp.argmin(gap2, axis=1) // ok.shape[1] % problem.bounces + 1
+    return jnp.where(jnp.any(drawn), order, 0)
 
 
 @eqx.filter_jit

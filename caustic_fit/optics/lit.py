@@ -24,7 +24,7 @@ at or below the rim: nothing clips). q d_e and q c0 are computed from the homoge
 source without ever forming a distance to a point at infinity.
 """
 
-__all__ = ["Window", "height_of", "lit_weight", "shadow_of", "window"]
+__all__ = ["Window", "height_of", "lit_weight", "shadow_of", "window", "window_edges"]
 
 import equinox as eqx
 import jax
@@ -111,6 +111,34 @@ def lit_weight(win: Window, shadow, width, margin=0.0) -> Float[Array, "N M"]:
     rise = jax.nn.sigmoid((win.path - lo[None] + margin) / width)
     fall = jax.nn.sigmoid((hi[None] + margin - win.path) / width)
     return rise * fall
+
+
+def window_edges(caustic, win: Window, shadow):
+    """Where each bounce's light starts and stops landing on the plane: the window's ends.
+
+    The rays of one 2D path land on bounce k's segment (from the wall hit X_k along r_k)
+    over the part of the window that segment spans; where an end of the window falls
+    inside the segment, the light of that order ends there in a sharp edge on the plane
+    (the rim's shadow in that order's light). Near the order's caustic the rays crowd
+    together and the edge is as bright as a caustic is: a photo shows it as a ridge.
+
+    Arguments:
+        caustic: the ``Caustic`` the ``Window`` ``win`` was made of. shadow: p (scalar).
+
+    Returns:
+        (points (2, N, M, 2), ok (2, N, M)): the edges where the window closes (index 0)
+        and where it opens (index 1; a lamp inside has none), cavity frame; ``ok`` where
+        the end lies strictly inside the segment of a ray the source lights.
+    """
+    lo, hi = win.bounds(shadow)
+    before = jnp.cumsum(caustic.chord, axis=0) - caustic.chord
+    entry = win.chord[None] + before  # the path at X_k, where segment k starts
+    ends = jnp.stack([hi, lo])[:, None, :]  # (2, 1, M)
+    s = ends - entry[None]
+    ok = ((s > 0) & (s < caustic.chord[None]) & jnp.isfinite(s) & caustic.lit[None, None]
+          & jnp.stack([jnp.ones_like(win.start, bool), win.start > 0])[:, None, :])
+    s = jnp.where(ok, s, 0.0)
+    return caustic.hits[None] + s[..., None] * caustic.directions[None], ok
 
 
 def shadow_of(inverse_distance, radius, wall_height, height=None, elevation=None):

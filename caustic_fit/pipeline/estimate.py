@@ -38,6 +38,7 @@ from caustic_fit.photo.ridges import wall_band_px
 from caustic_fit.pipeline.measure import (
     Measurement,
     measure,
+    on_visible_floor,
     outline_turn_sigma,
     px_per_unit,
     visible_disc,
@@ -149,6 +150,13 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
     scale = px_per_unit(m.plane_map)
     options = dataclasses.replace(fit_options(settings, wall, scale, outline_turn_sigma(m, wall)),
                                   visible=visible_disc(m.plane_map))
+    if options.shadows and options.visible is not None:
+        # Seen at a tilt, ridges outside the floor the wall's top shows lie on the near
+        # wall and its rim. Left in, they let a light that draws caustics there fit
+        # better than the true one; cut out, a fit that draws every order whole trusts
+        # the few arcs left (population 2026-0011: a lamp 189 sigmas off, session 12).
+        # The window's fit draws only what the light lands, edges included: it is cut.
+        m = on_visible_floor(m, options.visible)
     res = fit_source(m.points, wall, bounces, options)
     d = res.distances * scale
     inlier = np.abs(d) <= settings.robust.scale * float(wall.mean_radius()) * scale
@@ -343,11 +351,13 @@ def light_3d_doc(res: SourceFit, wall, rim_height, inlier) -> dict | None:
         return doc
     doc.update(shadow=p, log_shadow_sigma=sigma)
     if not bool(rim_shadow_seen(res.params, res.problem)):
-        # The window's far end (rays that meet the wall at the rim) looks like an order
-        # fading out; only the rim's shadow, its near end, is evidence of the light's
-        # height that nothing else in a photo mimics.
-        doc["reason"] = ("the ridges do not reach the rim's shadow: the light's height is "
-                         "not told from a bounce order fading out")
+        # Where an order merely stops at the window's far end (rays that meet the wall at
+        # the rim), it looks like an order fading out; the rim's shadow (the near end)
+        # and ridges along a window's edge are evidence of the light's height that
+        # nothing else in a photo mimics.
+        doc["reason"] = ("the ridges do not reach the rim's shadow nor run along a "
+                         "window's edge: the light's height is not told from a bounce "
+                         "order fading out")
         return doc
     if rim_height is None:
         doc["reason"] = "the rim's height is not given: the shadow alone is reported"

@@ -33,8 +33,9 @@ from caustic_fit.photo.ridges import RidgeOptions, Ridges, extract_ridges, wall_
 from caustic_fit.photo.uncalibrated import coaxial_floor
 from caustic_fit.pipeline.settings import Settings
 
-__all__ = ["OUTLINE_HARMONIC_PX", "Measurement", "measure", "outline_turn_sigma", "photo_ridges",
-           "px_per_unit", "similarity_map", "visible_disc"]
+__all__ = ["OUTLINE_HARMONIC_PX", "Measurement", "measure", "on_visible_floor",
+           "outline_turn_sigma", "photo_ridges", "px_per_unit", "similarity_map",
+           "visible_disc"]
 
 
 def px_per_unit(pmap: PlaneMap) -> float:
@@ -150,9 +151,9 @@ def photo_ridges(lum, wall, outline=None, correct_bias=True, camera=None,
     # Seen at a tilt the floor shows only through the wall's top, and the ridges outside
     # the top's image lie on the near rim: leaving them out is right, but on population
     # 2026-0011 it left two short arcs that a lamp inside fits, 189 sigmas off, where
-    # with them the fit is refused (docs/benchmarks.md, session 12). The mask waits for
-    # a fit that weighs the rim's shadow; the coverage term already keeps to what shows
-    # (``visible_disc``).
+    # with them the fit is refused (docs/benchmarks.md, session 12). They are kept here;
+    # the fit with the light's 3D window, which weighs the rim's shadow, cuts them
+    # (``on_visible_floor``); the coverage term keeps to what shows (``visible_disc``).
     mask = (reg or outline).mask(lum.shape, wall_band_px(outline))
     if not mask.any():
         raise RunError("the outline leaves no floor inside its wall band")
@@ -247,6 +248,20 @@ def visible_disc(pmap: PlaneMap) -> tuple | None:
     (a, b, c), *_ = np.linalg.lstsq(A, np.sum(xy * xy, axis=1), rcond=None)
     x0, y0 = a / 2, b / 2
     return (float(x0), float(y0), float(math.sqrt(max(c + x0 * x0 + y0 * y0, 0.0))))
+
+
+def on_visible_floor(m: Measurement, visible: tuple) -> Measurement:
+    """``m`` with only the ridge points on the disc ``visible`` (x, y, radius; cavity
+    frame, ``visible_disc``) of the floor a tilted view shows.
+
+    Raises:
+        NoRidgesFound: fewer than 10 points are left.
+    """
+    x, y, radius = visible
+    keep = np.hypot(m.points[:, 0] - x, m.points[:, 1] - y) <= radius
+    if keep.sum() < 10:
+        raise NoRidgesFound("no caustic ridges found on the floor the wall's top shows")
+    return dataclasses.replace(m, points=m.points[keep])
 
 
 def measure(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Settings,
