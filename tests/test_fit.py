@@ -156,3 +156,16 @@ def test_a_converging_light_is_refused_with_what_to_try():
     ok, message = fit.source._light_verdict(light(-0.15, 0.7), light(0.008, 0.005))
     assert not ok and "converges" in message and "settings light-3d" in message
     assert fit.source._light_verdict(light(-0.01, 0.7), light(0.008, 0.005)) == (True, "")
+
+
+@pytest.mark.parametrize("q, sq, refused", [(1.0000068, 0.0007, True), (0.998, 0.001, True),
+                                            (1.05, 0.01, False), (0.9, 0.02, False)])
+def test_a_lamp_on_the_wall_is_refused(q, sq, refused):
+    """A lamp within 3 of its sigmas of the wall (inverse_distance 1) is neither inside nor
+    outside: refused, naming what to try (the first case is bench_oblique's
+    t20-pp0-lamp_inside-0 with the window before it drew its edges: 225 px off)."""
+    light = lambda q, a: types.SimpleNamespace(inverse_distance=q, from_angle=a)  # noqa: E731
+    ok, message = fit.source._light_verdict(light(q, 0.7), light(sq, 0.002))
+    assert ok is not refused
+    if refused:
+        assert "on the wall" in message and "settings light-3d" in message

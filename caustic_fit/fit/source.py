@@ -392,8 +392,9 @@ def _evenly_thinned(points, n):
 
 
 def _light_verdict(params, sigma):
-    """(converged, message) of a converged fit's light: refused where it converges or
-    where the ridges do not pin it (``MAX_LIGHT_SPREAD``)."""
+    """(converged, message) of a converged fit's light: refused where it converges, where
+    it lies on the wall within its sigma, or where the ridges do not pin it
+    (``MAX_LIGHT_SPREAD``)."""
     q, sq = float(params.inverse_distance), float(sigma.inverse_distance)
     if q < -3 * sq:
         # No lamp or sun sends converging light; within its sigma of 0 it is parallel light.
@@ -401,6 +402,16 @@ def _light_verdict(params, sigma):
                        "< 0): no lamp or sun fits the ridges; the model may draw orders "
                        "the rim's shadow hides (try the light's 3D window, the packaged "
                        "pipeline settings light-3d, or another number of bounces)")
+    if abs(q - 1.0) <= 3 * sq:
+        # A lamp is not in the wall: a fit that puts it there within its sigma tells
+        # neither a lamp inside nor one outside (its caustics sweep the whole cavity and
+        # fit much a little: a tilted view's lamp inside, benchmarks/bench_oblique.py
+        # t20-pp0-lamp_inside without the window, converged there 225 px off).
+        return False, (f"the fitted lamp lies on the wall (inverse_distance {q:.4f} +- "
+                       f"{sq:.4f}): no lamp inside or outside fits the ridges; the model "
+                       "may draw orders the rim's shadow hides (try the light's 3D "
+                       "window, the packaged pipeline settings light-3d, or another "
+                       "number of bounces)")
     spread = light_spread(q, sq, float(sigma.from_angle))
     if spread > MAX_LIGHT_SPREAD:
         # (the first-order spread runs past 90 deg where the sigmas are huge: it is then
