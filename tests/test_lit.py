@@ -93,13 +93,14 @@ def test_window_edges_are_where_the_3d_rays_stop_landing(case):
     source, shadow = _model(wall, light, W)
     theta1 = theta_grid(90)
     c = caustics(wall, source, theta1, BOUNCES)
-    pts, ok = (np.asarray(v) for v in window_edges(c, window(wall, source, c), shadow))
+    pts, ok, along = (np.asarray(v) for v in window_edges(c, window(wall, source, c), shadow))
     if not np.isfinite(shadow):
         assert not ok.any()
         return
     hits, dirs, chord = (np.asarray(v) for v in (c.hits, c.directions, c.chord))
     # the edge's distance along its segment, from the points themselves
     s = np.einsum("enmd,nmd->enm", pts - hits[None], dirs)
+    assert np.allclose(np.where(ok, s, 0.0), along, atol=1e-9)
     compared = 0
     for j in np.flatnonzero(np.asarray(c.lit)):
         truth = ref.landings(wall_dict, light, W, float(theta1[j]), BOUNCES)
@@ -147,7 +148,7 @@ def test_lit_weight_gradient_is_finite(source):
         s = Source(xyw)
         c = caustics(CIRCLE[0], s, theta1, 2)
         win = window(CIRCLE[0], s, c)
-        edges, ok = window_edges(c, win, jnp.exp(log_shadow))
+        edges, ok, _ = window_edges(c, win, jnp.exp(log_shadow))
         return (jnp.sum(lit_weight(win, jnp.exp(log_shadow), 0.01))
                 + jnp.sum(jnp.where(ok[..., None], edges, 0.0)))
 

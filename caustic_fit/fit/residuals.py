@@ -15,7 +15,8 @@ With the light's 3D window (``FitProblem.shadowed``) each order is drawn only wh
 rays reach the plane, and the window's ends are drawn too: where an order's light stops
 landing (the rim's shadow in that light) it ends in a sharp edge, as bright as the
 caustic near it, which a photo shows as a ridge. A ridge point may lie on an edge; an
-edge with no ridge point along it costs nothing (far from the caustic it is faint).
+edge within ``EDGE_BRIGHT`` of its order's caustic point along the ray is as bright as a
+caustic and costs coverage like one; farther on, where it fades, nothing.
 """
 
 import equinox as eqx
@@ -136,21 +137,36 @@ def _curve(params, problem, wall, theta1, margin=0.0):
     (C, M), lit (C, M), covered (C, M)). Without ``shadowed`` the curves are the N
     bounces' caustics, lit 1 and each drawn sample to be covered by a ridge point; with
     it the caustics with their lit weights (``lit_weights``), then the N orders' edges
-    where their window closes and the N where it opens (``window_edges``, lit 1, not
-    to be covered): C = 3 N. Row c is of order c % N + 1."""
+    where their window closes and the N where it opens (``window_edges``, lit 1, to be
+    covered where ``bright_edges``): C = 3 N. Row c is of order c % N + 1."""
     source = params.source(wall)
     model = caustics(wall, source, theta1, problem.bounces)
     points = params.to_data_frame(model.points, problem.frame_free)
     if not problem.shadowed:
         return points, model.drawn, jnp.ones(model.drawn.shape), model.drawn
     weight = lit_weights(params, problem, model, wall, margin)
-    edges, ok = window_edges(model, window(wall, source, model), _shadow(params, problem))
+    edges, ok, along = window_edges(model, window(wall, source, model),
+                                    _shadow(params, problem))
     n, m = model.drawn.shape
+    bright = bright_edges(model, ok, along, wall).reshape(2 * n, m)
     edges = params.to_data_frame(edges.reshape(2 * n, m, 2), problem.frame_free)
     ok = ok.reshape(2 * n, m)
     return (jnp.concatenate([points, edges]), jnp.concatenate([model.drawn, ok]),
             jnp.concatenate([weight, jnp.ones(ok.shape)]),
-            jnp.concatenate([model.drawn, jnp.zeros_like(ok)]))
+            jnp.concatenate([model.drawn, bright]))
+
+
+# Along its ray, a 2D fan's light grows as 1 / |distance to its caustic point|: a window's
+# edge within this share of R of it is at least as bright as the caustic is that far from
+# its own fold, and a photo that shows the caustic shows the edge there too.
+EDGE_BRIGHT = 0.1
+
+
+def bright_edges(model, ok, along, wall):
+    """(2, N, M) the window edges (``window_edges``: ok, along) within ``EDGE_BRIGHT`` R
+    of their order's drawn caustic point on the same ray."""
+    near = jnp.abs(along - model.lam[None]) <= EDGE_BRIGHT * wall.mean_radius()
+    return ok & model.drawn[None] & near
 
 
 def _shadow(params, problem):
@@ -341,7 +357,7 @@ def shadow_costs(params, problem, log_shadows):
     (S,), the rest of ``params`` as given (its own log_shadow unused): the ridge points'
     Euclidean distances to the nearest lit model sample or window edge (``_curve``) and
     the coverage gaps of the lit samples, through the Cauchy transform, the coverage
-    weighted as in ``residuals``.
+    weighted as in ``residuals`` (the bright edges' too).
 
     The caustics, their window and the table of point-sample distances are computed once
     for all S shadows, which change only which samples are lit: this is what lets the
@@ -366,16 +382,21 @@ def shadow_costs(params, problem, log_shadows):
 
     def one(log_shadow):
         lit = drawn & (lit_weight(win, jnp.exp(log_shadow), problem.noise).reshape(-1) > 0.5)
-        edges, ok = window_edges(model, win, jnp.exp(log_shadow))
+        edges, ok, along = window_edges(model, win, jnp.exp(log_shadow))
+        bright = bright_edges(model, ok, along, wall).reshape(-1)
         edges = params.to_data_frame(edges, problem.frame_free).reshape(-1, 2)
         edge2 = ((points[:, :1] - edges[None, :, 0]) ** 2
                  + (points[:, 1:] - edges[None, :, 1]) ** 2 + pad)
         near = jnp.minimum(jnp.min(jnp.where(lit[None], gap2, jnp.inf), axis=1),
                            jnp.min(jnp.where(ok.reshape(-1)[None], edge2, jnp.inf), axis=1))
+        edge_gap = safe_sqrt(jnp.min(edge2, axis=0))
+        edge_cover = cauchy(jnp.maximum(edge_gap - 3 * problem.noise, 0.0), c) ** 2
+        edge_cover = jnp.where(bright & _seen(edges, problem), edge_cover, 0.0)
         d = jnp.where(jnp.any(lit) | jnp.any(ok),
                       safe_sqrt(jnp.where(jnp.isfinite(near), near, 0.0)), 10 * c)
         return (jnp.sum(problem.weight * cauchy(d, c) ** 2)
-                + problem.coverage_weight * jnp.sum(jnp.where(lit & seen, coverage, 0.0)))
+                + problem.coverage_weight * (jnp.sum(jnp.where(lit & seen, coverage, 0.0))
+                                             + jnp.sum(edge_cover)))
 
     return jax.lax.map(one, log_shadows)
 

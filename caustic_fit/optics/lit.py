@@ -126,9 +126,11 @@ def window_edges(caustic, win: Window, shadow):
         caustic: the ``Caustic`` the ``Window`` ``win`` was made of. shadow: p (scalar).
 
     Returns:
-        (points (2, N, M, 2), ok (2, N, M)): the edges where the window closes (index 0)
-        and where it opens (index 1; a lamp inside has none), cavity frame; ``ok`` where
-        the end lies strictly inside the segment of a ray the source lights.
+        (points (2, N, M, 2), ok (2, N, M), along (2, N, M)): the edges where the window
+        closes (index 0) and where it opens (index 1; a lamp inside has none), cavity
+        frame; ``ok`` where the end lies strictly inside the segment of a ray the source
+        lights; ``along`` the edge's distance from X_k along the segment (0 where not
+        ``ok``), to set beside the caustic point's ``caustic.lam``.
     """
     lo, hi = win.bounds(shadow)
     before = jnp.cumsum(caustic.chord, axis=0) - caustic.chord
@@ -138,7 +140,7 @@ def window_edges(caustic, win: Window, shadow):
     ok = ((s > 0) & (s < caustic.chord[None]) & jnp.isfinite(s) & caustic.lit[None, None]
           & jnp.stack([jnp.ones_like(win.start, bool), win.start > 0])[:, None, :])
     s = jnp.where(ok, s, 0.0)
-    return caustic.hits[None] + s[..., None] * caustic.directions[None], ok
+    return caustic.hits[None] + s[..., None] * caustic.directions[None], ok, s
 
 
 def shadow_of(inverse_distance, radius, wall_height, height=None, elevation=None):
