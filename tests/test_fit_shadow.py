@@ -19,6 +19,9 @@ from caustic_fit import fit
 from caustic_fit.optics.caustic import theta_grid
 from caustic_fit.optics.lit import shadow_of
 from caustic_fit.pipeline.estimate import COMPARABLE_CHI2, ambiguity_checked
+from caustic_fit.pipeline.population import _camera_of, judge
+from caustic_fit.pipeline.roundtrip import trip
+from caustic_fit.pipeline.settings import load_settings
 from caustic_fit.render import parse_scene
 from caustic_fit.truth import lit_flags
 
@@ -113,3 +116,34 @@ def test_an_alternative_drawing_the_same_caustics_widens_the_sigma(shadowed_fit)
     assert checked.converged
     assert float(checked.sigma.from_angle) >= step
     assert float(checked.sigma.inverse_distance) == pytest.approx(float(res.sigma.inverse_distance))
+
+
+# A tilted view (bench_oblique's t20-pp0-lamp_inside-0): a lamp inside, 2.5 R above the
+# floor of a cup 0.95 R deep, so that the first order's light stops landing well before
+# its caustic: the photo's ridges run along that edge (the reflected light's inner
+# boundary), and only the cusp is caustic.
+TILTED = {
+    "cavity": {"kind": "circle", "radius": R},
+    "source": {"kind": "point", "x": -1.98, "y": 16.15, "height": 100.76},
+    "optics": {"reflectivity": 0.85, "bounces": 2}, "scene": {"wall_height": 37.85},
+    "camera": {"kind": "pinhole", "width": 800, "height": 800, "focal_px": 900.0,
+               "distance": 217.85, "tilt_deg": 20.0, "principal_px": [399.5, 399.5]},
+    "sensor": {"psf_sigma_px": 1.2, "read_noise": 0.01, "exposure": 0.4},
+    "extras": {"floor_albedo": 0.3, "table_albedo": 0.4, "rim_width_mm": 2.0},
+    "render": {"rays": 8_000_000, "seed": 1293274076},
+}
+
+
+def test_a_tilted_lamp_inside_seen_along_its_window_edge_is_right():
+    """Rendered by the Monte Carlo renderer and estimated with the camera and the light's
+    3D window: the lamp within issue 16's 2 px at a 20 deg tilt and within 3 of its
+    sigmas, its height within issue 13's 5%. (Without the window's edges this photo's
+    fit put the lamp on the wall, 225 px off, and without the window it is refused.)"""
+    scene = parse_scene(TILTED)
+    row = trip(scene, "tilted", load_settings("estimate-source", "light-3d"),
+               camera=_camera_of(scene))
+    status, err, z = judge(row, inside=True)
+    assert row["converged"], row.get("error") or row.get("message")
+    assert err["position_px"] <= 2.0 and max(abs(z["x"]), abs(z["y"])) <= 3, (err, z)
+    light = row["light_3d"]
+    assert light["height"] == pytest.approx(TILTED["source"]["height"], rel=0.05), light
