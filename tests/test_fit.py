@@ -169,3 +169,6 @@ def test_a_lamp_on_the_wall_is_refused(q, sq, refused):
     assert ok is not refused
     if refused:
         assert "on the wall" in message and "settings light-3d" in message
+        # a fit that had the window is not told to try it
+        ok, message = fit.source._light_verdict(light(q, 0.7), light(sq, 0.002), True)
+        assert "on the wall" in message and "light-3d" not in message

@@ -356,7 +356,7 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     failed = first["result"] if first["result"] != optx.RESULTS.successful else out["result"]
     converged, message = verdict(failed, final, float(out["origin_cost"]), (params, sigma))
     if converged:
-        converged, message = _light_verdict(params, sigma)
+        converged, message = _light_verdict(params, sigma, shadowed)
     close = [(normalized(solved[i]["value"]), float(cost[i] / cost[best]))
              for i in range(len(solved))
              if i != best and cost[i] <= 1.05 * cost[best] and _differs(solved[i]["value"], params)]
@@ -391,27 +391,27 @@ def _evenly_thinned(points, n):
     return points[np.linspace(0, len(points) - 1, n).round().astype(int)]
 
 
-def _light_verdict(params, sigma):
+def _light_verdict(params, sigma, shadowed=False):
     """(converged, message) of a converged fit's light: refused where it converges, where
     it lies on the wall within its sigma, or where the ridges do not pin it
-    (``MAX_LIGHT_SPREAD``)."""
+    (``MAX_LIGHT_SPREAD``); what to try names the light's 3D window unless the fit
+    (``shadowed``) had it."""
     q, sq = float(params.inverse_distance), float(sigma.inverse_distance)
+    hint = ("the outline may be wrong, or the photo show other orders (try another number "
+            "of bounces)" if shadowed else
+            "the model may draw orders the rim's shadow hides (try the light's 3D window, "
+            "the packaged pipeline settings light-3d, or another number of bounces)")
     if q < -3 * sq:
         # No lamp or sun sends converging light; within its sigma of 0 it is parallel light.
         return False, (f"the fitted light converges (inverse_distance {q:.4f} +- {sq:.4f} "
-                       "< 0): no lamp or sun fits the ridges; the model may draw orders "
-                       "the rim's shadow hides (try the light's 3D window, the packaged "
-                       "pipeline settings light-3d, or another number of bounces)")
+                       f"< 0): no lamp or sun fits the ridges; {hint}")
     if abs(q - 1.0) <= 3 * sq:
         # A lamp is not in the wall: a fit that puts it there within its sigma tells
         # neither a lamp inside nor one outside (its caustics sweep the whole cavity and
         # fit much a little: a tilted view's lamp inside, benchmarks/bench_oblique.py
         # t20-pp0-lamp_inside without the window, converged there 225 px off).
         return False, (f"the fitted lamp lies on the wall (inverse_distance {q:.4f} +- "
-                       f"{sq:.4f}): no lamp inside or outside fits the ridges; the model "
-                       "may draw orders the rim's shadow hides (try the light's 3D "
-                       "window, the packaged pipeline settings light-3d, or another "
-                       "number of bounces)")
+                       f"{sq:.4f}): no lamp inside or outside fits the ridges; {hint}")
     spread = light_spread(q, sq, float(sigma.from_angle))
     if spread > MAX_LIGHT_SPREAD:
         # (the first-order spread runs past 90 deg where the sigmas are huge: it is then
