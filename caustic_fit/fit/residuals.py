@@ -433,14 +433,20 @@ def on_edges(params, problem):
     ``shadowed``."""
     if not problem.shadowed:
         return jnp.zeros(problem.points.shape[0], bool)
+    row, gap2, _ = _nearest_curve(params, problem)
+    return (problem.weight > 0) & (gap2 < (3 * problem.noise) ** 2) & (row >= problem.bounces)
+
+
+def _nearest_curve(params, problem):
+    """For each ridge point the row of ``_curve`` whose drawn, lit sample is nearest it,
+    the squared distance to that sample, and whether anything is drawn at all."""
     curves, ok, lit, _ = _curve(params, problem, problem.wall, problem.theta1)
     drawn = (ok & (lit > 0.5)).reshape(-1)
     gap2 = (jnp.sum((problem.points[:, None] - curves.reshape(-1, 2)[None]) ** 2, axis=-1)
             + jnp.where(drawn, 0.0, jnp.inf)[None])
     nearest = jnp.argmin(gap2, axis=1)
     rows = jnp.arange(problem.points.shape[0])
-    close = gap2[rows, nearest] < (3 * problem.noise) ** 2
-    return (problem.weight > 0) & close & (nearest // ok.shape[1] >= problem.bounces)
+    return nearest // ok.shape[1], gap2[rows, nearest], jnp.any(drawn)
 
 
 @eqx.filter_jit
@@ -454,13 +460,8 @@ def point_distances(params, problem):
 def nearest_orders(params, problem):
     """(P,) the bounce order (1..N) of the drawn model caustic (or its window's edge)
     nearest each ridge point (0 where nothing is drawn)."""
-    curves, ok, lit, _ = _curve(params, problem, problem.wall, problem.theta1)
-    samples = curves.reshape(-1, 2)
-    drawn = ok & (lit > 0.5)
-    gap2 = (jnp.sum((problem.points[:, None] - samples[None]) ** 2, axis=-1)
-            + jnp.where(drawn.reshape(-1), 0.0, jnp.inf)[None])
-    order = jnp.argmin(gap2, axis=1) // ok.shape[1] % problem.bounces + 1
-    return jnp.where(jnp.any(drawn), order, 0)
+    row, _, anything = _nearest_curve(params, problem)
+    return jnp.where(anything, row % problem.bounces + 1, 0)
 
 
 @eqx.filter_jit
