@@ -1,10 +1,17 @@
 """The source fit with the light in 3D: ridge points only where the light reaches the plane.
 
-The points are the model caustic's, kept where ``caustic_fit.truth.lit_flags`` (the
-render kernel's chords and the scene's heights: not ``optics.lit``) says a 3D ray lands
-there, and jittered with Gaussian noise of 0.03 mm (0.25 px at 8 px/mm). The fit must
-find the azimuth, the inverse distance and the light's shadow again within 4 of its own
-sigmas (a false failure rate of ~1e-4 each if the sigmas are honest).
+The points are what a photo shows: the model caustic's, kept where
+``caustic_fit.truth.lit_flags`` (the render kernel's chords and the scene's heights: not
+``optics.lit``) says a 3D ray lands there, and the edges of each order's light near its
+caustic, where 3D rays traced one by one (tests/reference_lit.py) stop landing. Near its
+caustic point an edge runs along the caustic's tangent, where the order's rays crowd: it
+is as bright as the caustic, and a render shows it as a ridge that goes on past the
+caustic's lit end (bench_oblique's t20-pp0: 332 of 547 ridge points on it). Without it
+the data end where the photo's would not, and the fit slid the window to end them there
+(a low sun over a deep cup: inverse distance 0.058 +- 0.004, 15 of its sigmas off). All
+are jittered with Gaussian noise of 0.03 mm (0.25 px at 8 px/mm). The fit must find the
+azimuth, the inverse distance and the light's shadow again within 4 of its own sigmas (a
+false failure rate of ~1e-4 each if the sigmas are honest).
 """
 
 import dataclasses
@@ -24,6 +31,8 @@ from caustic_fit.pipeline.roundtrip import trip
 from caustic_fit.pipeline.settings import load_settings
 from caustic_fit.render import parse_scene
 from caustic_fit.truth import lit_flags
+
+import reference_lit as ref
 
 # Minutes of compiling from a cold cache (the shadowed solvers of three bounces): the
 # default suite keeps the lit window's own tests (tests/test_lit.py).
@@ -47,11 +56,46 @@ SCENES = [
 ]
 
 
+# An edge is drawn as a photo shows it within this distance of its order's caustic point
+# along the ray (the fit's own EDGE_BRIGHT), and not within the reference's step of
+# the segment's ends, where it is not told from the next order's start.
+EDGE_NEAR, END_TOL = 0.1 * R, 3e-3 * R
+
+
+def _reference_light(source):
+    if source["kind"] == "parallel":
+        return {"kind": "sun", "from_angle": math.radians(source["from_deg"]),
+                "elevation": math.radians(source["elevation_deg"])}
+    return {"kind": "lamp", "x": source["x"], "y": source["y"], "H": source["height"]}
+
+
+def _edge_points(source, height, bounces, curve, theta1):
+    """(E, 2) the reference's farthest and nearest landings of each order on each ray,
+    where they lie inside its segment and within ``EDGE_NEAR`` of its caustic point."""
+    wall = {"kind": "circle", "radius": R, "cx": 0.0, "cy": 0.0, "rotation": 0.0}
+    lam, drawn, chord = (np.asarray(v) for v in (curve.lam, curve.drawn, curve.chord))
+    out = []
+    for j in np.flatnonzero(np.asarray(curve.lit)):
+        tr = ref.trace_heights(wall, _reference_light(source), height, float(theta1[j]),
+                               bounces, heights=2001)
+        for k in range(bounces):
+            sel = np.flatnonzero(tr["order"] == k + 1)
+            if not len(sel) or not drawn[k, j]:
+                continue
+            for i in (sel[np.argmax(tr["s"][sel])], sel[np.argmin(tr["s"][sel])]):
+                s = tr["s"][i]
+                if END_TOL < s < chord[k, j] - END_TOL and abs(s - lam[k, j]) <= EDGE_NEAR:
+                    out.append(tr["land"][i])
+    return np.reshape(out, (-1, 2))
+
+
 def _points(tables, bounces, n=700, seed=3):
     scene = parse_scene(tables)
-    curve = cf.caustics(scene.wall, scene.source, theta_grid(4000), bounces)
+    theta1 = theta_grid(4000)
+    curve = cf.caustics(scene.wall, scene.source, theta1, bounces)
     lit = lit_flags(scene, curve)
-    clean = np.asarray(curve.points)[lit]
+    edges = _edge_points(tables["source"], scene.wall_height, bounces, curve, theta1)
+    clean = np.concatenate([np.asarray(curve.points)[lit], edges])
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(clean), min(n, len(clean)), replace=False)
     return scene, clean[pick] + rng.normal(0, 0.03, (len(pick), 2))

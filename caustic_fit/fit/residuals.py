@@ -134,11 +134,11 @@ def cauchy(r, c):
 
 def _curve(params, problem, wall, theta1, margin=0.0):
     """The model curves on ``theta1`` in the data's frame: (points (C, M, 2), drawn
-    (C, M), lit (C, M), covered (C, M)). Without ``shadowed`` the curves are the N
+    (C, M), lit (C, M), covered (C, M) weights). Without ``shadowed`` the curves are the N
     bounces' caustics, lit 1 and each drawn sample to be covered by a ridge point; with
     it the caustics with their lit weights (``lit_weights``), then the N orders' edges
     where their window closes and the N where it opens (``window_edges``, lit 1, to be
-    covered where ``bright_edges``): C = 3 N. Row c is of order c % N + 1."""
+    covered as ``bright_edges`` weighs them): C = 3 N. Row c is of order c % N + 1."""
     source = params.source(wall)
     model = caustics(wall, source, theta1, problem.bounces)
     points = params.to_data_frame(model.points, problem.frame_free)
@@ -153,20 +153,26 @@ def _curve(params, problem, wall, theta1, margin=0.0):
     ok = ok.reshape(2 * n, m)
     return (jnp.concatenate([points, edges]), jnp.concatenate([model.drawn, ok]),
             jnp.concatenate([weight, jnp.ones(ok.shape)]),
-            jnp.concatenate([model.drawn, bright]))
+            jnp.concatenate([model.drawn.astype(float), bright]))
 
 
 # Along its ray, a 2D fan's light grows as 1 / |distance to its caustic point|: a window's
 # edge within this share of R of it is at least as bright as the caustic is that far from
-# its own fold, and a photo that shows the caustic shows the edge there too.
-EDGE_BRIGHT = 0.1
+# its own fold, and a photo that shows the caustic shows the edge there too. The edge
+# fades over EDGE_FADE of R beyond it: a hard cut made the fit's cost jump wherever an
+# edge sample crossed it, and LM stopped in the steps (a low sun over a deep cup fitted
+# at 15 of its sigmas).
+EDGE_BRIGHT, EDGE_FADE = 0.1, 0.02
 
 
 def bright_edges(model, ok, along, wall):
-    """(2, N, M) the window edges (``window_edges``: ok, along) within ``EDGE_BRIGHT`` R
-    of their order's drawn caustic point on the same ray."""
-    near = jnp.abs(along - model.lam[None]) <= EDGE_BRIGHT * wall.mean_radius()
-    return ok & model.drawn[None] & near
+    """(2, N, M) how much each window edge (``window_edges``: ok, along) is to be covered
+    by a ridge point: 1 within ``EDGE_BRIGHT`` R of its order's drawn caustic point on the
+    same ray, fading to 0 over ``EDGE_FADE`` R beyond; 0 where there is no edge."""
+    radius = wall.mean_radius()
+    near = jax.nn.sigmoid((EDGE_BRIGHT * radius - jnp.abs(along - model.lam[None]))
+                          / (EDGE_FADE * radius))
+    return jnp.where(ok & model.drawn[None], near, 0.0)
 
 
 def _shadow(params, problem):
@@ -260,8 +266,8 @@ def distances(params, problem, wall=None, euclid=0.0):
         distance = euclid * safe_sqrt(d2) + (1 - euclid) * distance
     distance = jnp.where(jnp.any(drawn), distance, 10 * problem.robust_scale)
     gap = safe_sqrt(jnp.sum((curves.reshape(-1, 2) - points[closest]) ** 2, axis=-1))
-    seen = covered.reshape(-1) & _seen(curves.reshape(-1, 2), problem)
-    coverage = jnp.where(seen, jnp.maximum(gap - 3 * problem.noise, 0.0), 0.0)
+    seen = covered.reshape(-1) * _seen(curves.reshape(-1, 2), problem)
+    coverage = seen * jnp.maximum(gap - 3 * problem.noise, 0.0)
     if not problem.shadowed:
         return distance * problem.weight, coverage, jnp.zeros_like(distance)
     # The light's 3D window: a lit sample with no ridge point near it costs coverage, a
@@ -391,7 +397,7 @@ def shadow_costs(params, problem, log_shadows):
                            jnp.min(jnp.where(ok.reshape(-1)[None], edge2, jnp.inf), axis=1))
         edge_gap = safe_sqrt(jnp.min(edge2, axis=0))
         edge_cover = cauchy(jnp.maximum(edge_gap - 3 * problem.noise, 0.0), c) ** 2
-        edge_cover = jnp.where(bright & _seen(edges, problem), edge_cover, 0.0)
+        edge_cover = bright * _seen(edges, problem) * edge_cover
         d = jnp.where(jnp.any(lit) | jnp.any(ok),
                       safe_sqrt(jnp.where(jnp.isfinite(near), near, 0.0)), 10 * c)
         return (jnp.sum(problem.weight * cauchy(d, c) ** 2)

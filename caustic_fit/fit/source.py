@@ -312,8 +312,10 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     # compiled solver serves both where the counts are alike.
     loose = (jnp.asarray(max(o.rtol, 1e-3)), jnp.asarray(max(o.atol, 1e-5)), o.max_steps)
     rough = _thinned_problem(points, wall, bounces, o, problem)
-    solved = [_source_solve(take(starts, i), take(starts, i), rough, *loose)
-              for i in chosen]
+    begin = [take(starts, i) for i in chosen]
+    if shadowed:
+        begin = [_walked(b, problem, o) for b in begin]
+    solved = [_source_solve(b, b, rough, *loose) for b in begin]
     cost = np.array([float(s["cost"]) if np.isfinite(float(s["cost"])) else np.inf
                      for s in solved])
     best = int(np.argmin(cost))
@@ -333,7 +335,7 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
         c = min(float(problem.robust_scale), max(o.polish_scale * spread, 1e-9 * radius))
         problem = eqx.tree_at(lambda p: p.robust_scale, problem, jnp.asarray(c))
     tight = (jnp.asarray(o.rtol), jnp.asarray(o.atol), o.max_steps)
-    origin = take(starts, chosen[best])
+    origin = begin[best]
     out = _source_solve(first["value"], origin, problem, *tight)
     steps = int(first["steps"]) + int(out["steps"])
     profile = (np.zeros(0), np.zeros(0))
@@ -564,6 +566,64 @@ def _with_shadow(params, log_shadow):
     return eqx.tree_at(lambda p: p.log_shadow, params, jnp.asarray(float(log_shadow)))
 
 
+def _placed(params, problem, grid):
+    """The chamfer cost (``shadow_costs``) of ``params`` over the shadows ``grid`` (S,),
+    the rest held: (costs (S,), the best log p on a fine grid between the best one's
+    neighbours, its cost)."""
+    chamfer = lambda g: np.asarray(_shadow_scores(  # noqa: E731
+        jax.tree_util.tree_map(lambda v: np.asarray(v)[None], params), problem,
+        jnp.asarray(np.log(g))))[0]
+    costs = chamfer(grid)
+    i = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
+    fine = np.geomspace(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)], len(grid))
+    near = np.where(np.isfinite(c := chamfer(fine)), c, np.inf)
+    j = int(np.argmin(near))
+    return costs, float(np.log(fine[j])), float(near[j])
+
+
+# The walk's first step, as a share of the start grid's spacing of inverse distances
+# there, and how many times it is halved.
+WALK_STEP, WALK_HALVINGS = 1 / 16, 4
+
+
+def _walked(start, problem, o):
+    """``start`` with its inverse distance q walked downhill and its shadow placed anew
+    (``_placed``) at each step, the rest held: the chamfer cost (``shadow_costs``) of the
+    whole problem at the best shadow for each q.
+
+    The light's distance moves the window's edges along the rays as its shadow does, and
+    LM feels the shadow only within a few edge widths of where the ridges end: from a
+    start off in q by a tenth of the grid's spacing it stays there, the shadow moved to
+    match (a low sun over a deep cup, started at q = 0.04 with its shadow placed: q =
+    0.0385 at 12 times the cost of the truth's basin, reached from q = 0). The step
+    starts at ``WALK_STEP`` of the start grid's spacing about q (the search told lights no
+    nearer apart), is halved ``WALK_HALVINGS`` times where neither side is lower, and
+    never goes past a neighbouring grid value.
+    """
+    grid = np.asarray(o.shadows, float)
+    _, best, least = _placed(start, problem, grid)
+    q0 = q = float(start.inverse_distance)
+    qs = np.asarray(o.inverse_distances, float)
+    j = int(np.clip(np.searchsorted(qs, q), 1, len(qs) - 1))
+    spacing = qs[j] - qs[j - 1]
+    step = WALK_STEP * spacing
+    for _ in range(WALK_HALVINGS + 1):
+        moved = True
+        while moved:
+            moved = False
+            for side in (step, -step):
+                if abs(q + side - q0) > spacing:
+                    continue
+                trial = eqx.tree_at(lambda p: p.inverse_distance, start, np.asarray(q + side))
+                _, log_p, cost = _placed(trial, problem, grid)
+                if cost < least:
+                    q, best, least, moved = q + side, log_p, cost, True
+                    break
+        step /= 2
+    return eqx.tree_at(lambda p: (p.inverse_distance, p.log_shadow), start,
+                       (np.asarray(q), np.asarray(best)))
+
+
 def _profiled(out, origin, problem, o, tight):
     """The shadow placed, then solved with the rest: the chamfer cost (``shadow_costs``)
     over ``o.shadows`` with the rest held, again on a fine grid between the best one's
@@ -576,14 +636,7 @@ def _profiled(out, origin, problem, o, tight):
     tell the shadow (``_shadow_told``).
     """
     grid = np.asarray(o.shadows, float)
-    chamfer = lambda g: np.asarray(_shadow_scores(  # noqa: E731
-        jax.tree_util.tree_map(lambda v: np.asarray(v)[None], out["value"]), problem,
-        jnp.asarray(np.log(g))))[0]
-    costs = chamfer(grid)
-    i = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
-    fine = np.geomspace(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)], len(grid))
-    near = chamfer(fine)
-    best = float(np.log(fine[int(np.argmin(np.where(np.isfinite(near), near, np.inf)))]))
+    costs, best, _ = _placed(out["value"], problem, grid)
     steps = 0
     if abs(best - float(out["value"].log_shadow)) > 1e-12:
         again = _source_solve(_with_shadow(out["value"], best), origin, problem, *tight)
