@@ -20,6 +20,7 @@ import math
 import equinox as eqx
 import numpy as np
 import pytest
+import reference_lit as ref
 
 import caustic_fit as cf
 from caustic_fit import fit
@@ -31,8 +32,6 @@ from caustic_fit.pipeline.roundtrip import trip
 from caustic_fit.pipeline.settings import load_settings
 from caustic_fit.render import parse_scene
 from caustic_fit.truth import lit_flags
-
-import reference_lit as ref
 
 # Minutes of compiling from a cold cache (the shadowed solvers of three bounces): the
 # default suite keeps the lit window's own tests (tests/test_lit.py).
