@@ -597,8 +597,9 @@ def _walked(start, problem, o):
     match (a low sun over a deep cup, started at q = 0.04 with its shadow placed: q =
     0.0385 at 12 times the cost of the truth's basin, reached from q = 0). The step
     starts at ``WALK_STEP`` of the start grid's spacing about q (the search told lights no
-    nearer apart), is halved ``WALK_HALVINGS`` times where neither side is lower, and
-    never goes past a neighbouring grid value.
+    nearer apart), is halved ``WALK_HALVINGS`` times where neither side is lower, and the
+    walk stays within one such spacing of where it began (which may take it past the
+    neighbouring grid value: t30-pp0 walked from 4.39 to 3.34 across 3.5).
     """
     grid = np.asarray(o.shadows, float)
     _, best, least = _placed(start, problem, grid)
