@@ -1,5 +1,7 @@
-"""Benchmark: a Fourier wall's caustic with its closed-form support and point against the
-generic forms (forward-mode derivatives of ``support``), side by side (issue 15).
+"""Benchmark: a Fourier wall's caustic with its closed-form support, point and normal form
+(h, h', rho, rho' from the normal vector, which the exit solve evaluates at every step)
+against the generic forms (forward-mode derivatives of ``support`` at the normal's angle),
+side by side (issue 15).
 
 Each form runs in a process of its own (a jitted function's cache does not see a method
 swapped under it), alternately, twice: the caustic points and drawn mask (the job of
@@ -24,6 +26,7 @@ cf.configure()
 if {generic}:
     cf.Fourier.point = AbstractWall.point
     cf.Fourier._support_and_slope = AbstractWall._support_and_slope
+    cf.Fourier.normal_form = AbstractWall.normal_form
 wall, src = cf.Fourier(**FOURIER), cf.Source.point(3.0, 1.5)
 m = 1 << 18
 th = jnp.asarray(theta_grid(m))

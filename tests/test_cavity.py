@@ -105,6 +105,96 @@ def test_exit_from_a_wall_point_skips_the_start(name):
     )
 
 
+def test_fourier_normal_form_matches_the_series_differentiated_by_hand():
+    """h, h', rho = h + h'' and rho' = h' + h''' from the normal vector, no angle."""
+    wall = Fourier(**FOURIER, pose=Pose((1.5, -0.7), 0.4))
+    normal = np.stack([np.cos(THETA), np.sin(THETA)], 1)
+    got = [np.asarray(v) for v in wall.normal_form(jnp.asarray(normal))]
+    h, h1, h2 = fourier_closed_form(THETA, **FOURIER, rotation=0.4, center=(1.5, -0.7))
+    # rho' by hand: the orders' (1 - k^2) k (s_k cos k phi - c_k sin k phi); the centre's
+    # part of h' + h''' is zero.
+    k = np.arange(2, 2 + len(FOURIER["c"]))[:, None]
+    c, s = np.asarray(FOURIER["c"])[:, None], np.asarray(FOURIER["s"])[:, None]
+    phi = THETA - 0.4
+    rho1 = ((1 - k**2) * k * (-c * np.sin(k * phi) + s * np.cos(k * phi))).sum(0)
+    for g, w in zip(got, (h, h1, h + h2, rho1)):
+        np.testing.assert_allclose(g, w, atol=1e-12)
+
+
+# Walls near their convexity limit too: rho down to 0.4 and 1.0 (r0 = 10).
+EXIT_WALLS = {
+    "fourier": dict(**FOURIER, rotation=0.3, center=(0.5, -0.5)),
+    "fourier, rho 0.4": dict(r0=10.0, c=[3.2], s=[0.0], rotation=0.7, center=(-1.0, 0.5)),
+    "fourier, order 4, rho 1": dict(r0=10.0, c=[0.0, 0.0, 0.6], s=[0.0, 0.0, 0.0]),
+}
+
+
+def bisected_exit(params, p, u, steps=200):
+    """The exit's normal angle by bisection of det(x(theta) - p, u) on the half turn
+    n . u > 0, where it falls monotonically; x from the series differentiated by hand."""
+    phi = np.arctan2(u[1], u[0])
+    lo, hi = phi - np.pi / 2, phi + np.pi / 2
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        h, h1, _ = (v[0] for v in fourier_closed_form(np.array([mid]), **params))
+        x = h * np.array([np.cos(mid), np.sin(mid)]) + h1 * np.array([-np.sin(mid), np.cos(mid)])
+        f = (x[0] - p[0]) * u[1] - (x[1] - p[1]) * u[0]
+        lo, hi = (mid, hi) if f > 0 else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+@pytest.mark.parametrize("name", EXIT_WALLS)
+def test_exit_from_a_wall_point_with_its_normal_down_to_grazing_rays(name):
+    """The tracer's case: from x(theta0) with the normal there, at angles from head-on
+    to 1e-4 rad off the tangent (chords down to 1e-5 R), the exit is where
+    bisection on the hand-written series puts it (to 1e-15 rad), and never the start
+    point, which is also a root of the exit's equation."""
+    params = EXIT_WALLS[name]
+    wall = Fourier(params["r0"], params["c"], params["s"],
+                   pose=Pose(params.get("center", (0.0, 0.0)), params.get("rotation", 0.0)))
+    rng = np.random.default_rng(3)
+    theta0 = rng.uniform(-np.pi, np.pi, 24)
+    off = np.pi / 2 - np.concatenate([rng.uniform(0, 1.5, 16), np.full(8, 1e-4)])
+    off *= rng.choice([-1.0, 1.0], off.size)
+    start = np.asarray(wall.point(jnp.asarray(theta0)))
+    normal = np.stack([np.cos(theta0), np.sin(theta0)], 1)
+    u = -np.stack([np.cos(theta0 + off), np.sin(theta0 + off)], 1)  # inward, |off| < pi/2
+    x, n, s = (np.asarray(v) for v in wall.exit_hit(jnp.asarray(start), jnp.asarray(u),
+                                                     jnp.asarray(normal)))
+    np.testing.assert_allclose(x, start + s[:, None] * u, atol=1e-10)
+    assert np.all(s > 0)
+    want = np.array([bisected_exit(params, pi, ui) for pi, ui in zip(start, u)])
+    got = np.arctan2(n[:, 1], n[:, 0])
+    # float64 rounding of f near the root: ~1e-15 R over a slope rho (n . u) >= 1e-4 R.
+    np.testing.assert_allclose(np.angle(np.exp(1j * (got - want))), 0.0, atol=1e-9)
+
+
+def test_exit_second_derivatives_match_central_differences():
+    """d/de and d2/de2 of the exit point, e moving wall coefficients, pose and start.
+
+    Central differences with step 1e-3 carry a truncation error ~1e-6 (third and fourth
+    derivatives of order one), far below the 1e-4 bound; a correction right only to first
+    order would miss the second derivative by its own size."""
+    theta0 = jnp.asarray([0.3, 2.0, -2.5])
+    normal = jnp.stack([jnp.cos(theta0), jnp.sin(theta0)], -1)
+    inward = -jnp.stack([jnp.cos(theta0 + 0.4), jnp.sin(theta0 + 0.4)], -1)
+    base = Fourier(10.0, [0.3, 0.1], [0.1, 0.0], pose=Pose((0.0, 0.0), 0.3))
+
+    def exit_point(e):
+        wall = Fourier(10.0, [0.3 + e, 0.1], [0.1, 0.05 * e], pose=Pose((0.2 * e, 0.0), 0.3))
+        start = base.point(theta0) + e * jnp.asarray([0.1, -0.2])
+        return wall.exit_hit(start, inward, normal)[0]
+
+    first = jax.jacfwd(exit_point)
+    second = jax.jacfwd(first)
+    step = 1e-3
+    fd1 = (exit_point(step) - exit_point(-step)) / (2 * step)
+    fd2 = (exit_point(step) - 2 * exit_point(0.0) + exit_point(-step)) / step**2
+    np.testing.assert_allclose(np.asarray(first(0.0)), np.asarray(fd1), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(second(0.0)), np.asarray(fd2), atol=1e-4)
+    assert np.abs(np.asarray(fd2)).max() > 0.05  # a second derivative that matters
+
+
 def test_mean_radius_is_perimeter_over_two_pi():
     # Perimeter of a dense polygon on the exact ellipse: error ~ a (2 pi / n)^2 / 24 ~ 1e-11.
     a, b = 10.0, 6.0

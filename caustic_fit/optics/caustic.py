@@ -97,7 +97,7 @@ def _trace(wall, source, theta1, bounces):
     def bounce(carry, _):
         x, n, u = carry
         r = u - 2 * dot(u, n)[..., None] * n
-        x_next, n_next, chord = wall.exit_hit(x, r)
+        x_next, n_next, chord = wall.exit_hit(x, r, n)
         return (x_next, n_next, r), (x, n, r, chord)
 
     _, (x, n, r, chord) = jax.lax.scan(

@@ -22,18 +22,31 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from caustic_fit.optics.numerics import cross, dot, perp, safe_arctan2, safe_div, safe_sqrt, unit
+from caustic_fit.optics.numerics import (
+    cross,
+    dot,
+    perp,
+    safe_arctan2,
+    safe_div,
+    safe_norm,
+    safe_sqrt,
+    unit,
+)
 
 __all__ = ["AbstractWall", "Circle", "Ellipse", "Fourier", "Pose", "check_convex"]
 
-# The bracketed Newton iteration stops once no angle moves by more than the tolerance
-# (or after the step limit, which bisection alone would meet to 1e-12 rad); the two
-# differentiable steps below then take the error to machine precision.
+# The exit solve's bracketed Newton iteration stops once no normal turns by more than the
+# tolerance (or after the step limit, which bisection alone would meet to 1e-9 rad); the
+# second-order correction in ``exit_hit`` then takes the error to machine precision.
 _NEWTON_STEPS = 60
 _NEWTON_TOLERANCE = 1e-9
-# Two last steps are taken with gradients on, so that first and second derivatives (a
-# gradient of the forward-mode envelope) are those of the exact solution (see ``exit``).
-_DIFFERENTIABLE_STEPS = 2
+# Newton steps taken before the bracketed loop, without its bookkeeping: from the start
+# of ``_exit_start`` four reach 1e-9 rad on the walls of the tests, and the loop then
+# only confirms it (benchmarks/bench_caustic.py prints the throughput).
+_FREE_STEPS = 4
+# A Newton step turns the normal by a rotation of at most this (radians); the rotation's
+# Taylor series below is good to 1e-9 rad there, and a step's error is the next step's.
+_MAX_TURN = 1.0
 
 
 def _is_traced(*values):
@@ -150,75 +163,165 @@ class AbstractWall(eqx.Module):
         _, normal, s = self.exit_hit(p, u)
         return safe_arctan2(normal[..., 1], normal[..., 0]), s
 
-    def exit_hit(self, p, u):
+    def normal_form(self, normal):
+        """(h, h', rho, rho') where the outward normal is the unit vector ``normal`` (..., 2).
+
+        rho = h + h'' is the radius of curvature and rho' its slope in theta. This generic
+        version takes the angle of ``normal`` and forward-mode derivatives of ``support``;
+        a wall with a closed form in cos and sin (Fourier) overrides it without any
+        trigonometry, which is what makes its exit solve cheap.
+        """
+        theta = safe_arctan2(normal[..., 1], normal[..., 0])
+
+        def derivatives(theta):
+            return self.support_derivatives(theta)
+
+        (h, h1, h2), (_, _, h3) = jax.jvp(derivatives, (theta,), (jnp.ones_like(theta),))
+        return h, h1, h + h2, h1 + h3
+
+    def exit_hit(self, p, u, normal=None):
         """Like ``exit``, but returns (point (..., 2), outward normal (..., 2), distance).
+
+        Arguments:
+            p, u: as for ``exit``.
+            normal: (..., 2) the outward normal at ``p`` where ``p`` is on the wall (the
+                bounce tracer's case), or None. It only makes a better start.
 
         The bounce tracer uses this form: circles and ellipses give it in closed form
         without any trigonometry, which is most of the cost of a bounce.
 
         This generic version solves f(theta) = det(x(theta) - p, u) = 0 by Newton's
         method safeguarded by bisection, on the half turn where n . u > 0: there
-        f' = -rho (n . u) < 0, so f is monotone and the exit is its only root.
+        f' = -rho (n . u) < 0, so f is monotone and the exit is its only root. The
+        iterate is the unit normal itself, turned by each step and halved between the
+        bracket's ends by their normalised sum, so that no step takes a cosine or a sine.
+        The root is then moved by a second-order correction that carries the derivatives
+        (see ``_exit_correction``).
         """
-        phi = safe_arctan2(u[..., 1], u[..., 0])
-        p0, u0, wall0 = jax.lax.stop_gradient((p, u, self))
+        p0, u0, wall0, n0 = jax.lax.stop_gradient((p, u, self, normal))
+        c, s = wall0._exit_start(p0, u0, n0)
+        c, s = wall0._exit_solve(p0, u0, c, s)
+        return self._exit_correction(p, u, jax.lax.stop_gradient(jnp.stack([c, s], -1)))
 
-        def f_and_slope(wall, theta, p, u):
-            h, h1, h2 = wall.support_derivatives(theta)
-            n = unit(theta)
-            x = h[..., None] * n + h1[..., None] * perp(n)
-            return cross(x - p, u), -(h + h2) * dot(n, u)
+    def _exit_residual(self, p, u, c, s):
+        """f = det(x - p, u) and its slope -rho (n . u) in theta, at the normal (c, s)."""
+        h, h1, rho, _ = self.normal_form(jnp.stack([c, s], -1))
+        x, y = h * c - h1 * s, h * s + h1 * c
+        ux, uy = u[..., 0], u[..., 1]
+        return (x - p[..., 0]) * uy - (y - p[..., 1]) * ux, -rho * (c * ux + s * uy)
+
+    def _exit_start(self, p, u, normal):
+        """A start (c, s) inside the half turn n . u > 0.
+
+        From a wall point with normal n0, the exit normal of any circle tangent to the
+        wall there: n0 reflected along the chord, n0 - 2 (n0 . u) u, right to second
+        order for short chords (grazing rays) whatever the curvature. From an interior
+        point, the exit from the circle of mean radius.
+        """
+        if normal is not None:
+            k = 2 * dot(normal, u)
+            c, s = normal[..., 0] - k * u[..., 0], normal[..., 1] - k * u[..., 1]
+        else:
+            q = p - self.pose.center
+            b = dot(q, u)
+            hit = q + (-b + safe_sqrt(b * b - dot(q, q) + self.mean_radius() ** 2))[..., None] * u
+            norm = safe_norm(hit)
+            c, s = safe_div(hit[..., 0], norm, 1.0), safe_div(hit[..., 1], norm)
+        inside = c * u[..., 0] + s * u[..., 1] > 1e-12
+        return jnp.where(inside, c, u[..., 0]), jnp.where(inside, s, u[..., 1])
+
+    def _exit_solve(self, p, u, c, s):
+        """The exit normal (c, s) from the start (c, s), to ``_NEWTON_TOLERANCE`` rad."""
+        ux, uy = u[..., 0], u[..., 1]
+        change = jnp.max(jnp.full_like(c, jnp.inf))
+        for _ in range(_FREE_STEPS):
+            f, f1 = self._exit_residual(p, u, c, s)
+            step = -safe_div(f, f1)
+            nc, ns = _turned(c, s, step)
+            stays = nc * ux + ns * uy > 0
+            c, s = jnp.where(stays, nc, c), jnp.where(stays, ns, s)
+            # A step that would leave the half turn is not taken: that lane is not done.
+            change = jnp.max(jnp.where(stays, jnp.abs(step), jnp.inf))
 
         def newton_or_bisect(state):
-            i, theta, lo, hi, _ = state
-            f, f1 = f_and_slope(wall0, theta, p0, u0)
-            lo = jnp.where(f > 0, theta, lo)
-            hi = jnp.where(f > 0, hi, theta)
-            step = theta - safe_div(f, f1)
-            # Inclusive: a converged step lands on the bracket end it just set.
-            inside = (step >= lo) & (step <= hi)
-            new = jnp.where(inside, step, 0.5 * (lo + hi))
-            return i + 1, new, lo, hi, jnp.max(jnp.abs(new - theta))
+            i, c, s, lo_c, lo_s, hi_c, hi_s, _ = state
+            f, f1 = self._exit_residual(p, u, c, s)
+            up = f > 0  # f falls with theta: the root lies counter-clockwise of (c, s)
+            lo_c, lo_s = jnp.where(up, c, lo_c), jnp.where(up, s, lo_s)
+            hi_c, hi_s = jnp.where(up, hi_c, c), jnp.where(up, hi_s, s)
+            step = -safe_div(f, f1)
+            nc, ns = _turned(c, s, step)
+            # Within the bracket (an arc of less than a half turn), or a step too small
+            # to matter: rounding in the test must not throw a converged lane out.
+            inside = (lo_c * ns - lo_s * nc >= 0) & (nc * hi_s - ns * hi_c >= 0)
+            inside = inside | (jnp.abs(step) < _NEWTON_TOLERANCE)
+            mid_c, mid_s = lo_c + hi_c, lo_s + hi_s
+            mid = jnp.sqrt(jnp.maximum(mid_c * mid_c + mid_s * mid_s, 1e-300))
+            nc = jnp.where(inside, nc, mid_c / mid)
+            ns = jnp.where(inside, ns, mid_s / mid)
+            return i + 1, nc, ns, lo_c, lo_s, hi_c, hi_s, jnp.max(jnp.abs(c * ns - s * nc))
 
         def not_done(state):
             i, *_, change = state
             return (i < _NEWTON_STEPS) & (change > _NEWTON_TOLERANCE)
 
-        phi = jax.lax.stop_gradient(phi)
-        half = jnp.pi / 2
-        start = jnp.clip(wall0._exit_guess(p0, u0, phi), phi - half + 1e-12, phi + half - 1e-12)
-        _, theta, *_ = jax.lax.while_loop(
-            # The infinite start change is built from start so that it varies like it
-            # (a shard_map over devices needs the carry types to match).
-            not_done, newton_or_bisect,
-            (0, start, phi - half, phi + half, jnp.max(jnp.full_like(start, jnp.inf))),
+        # The bracket starts as the half turn's ends, u turned by -90 and +90 degrees; the
+        # loop does not run where the free steps have converged everywhere. (The start
+        # change is built from c so that it varies like it: a shard_map over devices
+        # needs the carry types to match.)
+        _, c, s, *_ = jax.lax.while_loop(
+            not_done, newton_or_bisect, (0, c, s, uy, -ux, -uy, ux, change)
         )
-        theta = jax.lax.stop_gradient(theta)
-        for _ in range(_DIFFERENTIABLE_STEPS):
-            # Only f carries gradients; the slope is held at its value. At the root these
-            # steps are then exact to second order in any parameter (each step adds one
-            # order), which is what the envelope's forward derivative and a gradient of it
-            # need, at about half the cost of differentiating the slope too.
-            _, f1 = f_and_slope(wall0, jax.lax.stop_gradient(theta), p0, u0)
-            theta = theta - safe_div(cross(self.point(theta) - p, u), f1)
-        x = self.point(theta)
-        return x, unit(theta), dot(x - p, u)
+        return c, s
+
+    def _exit_correction(self, p, u, n):
+        """The exit (point, normal, distance) at the root n, with derivatives.
+
+        n holds no derivatives; the root theta* + d moves with the wall, p and u. Two
+        Newton steps with the slope held at its value, written out to second order in d:
+        d1 = -F / F'0, d = d1 - ((F' - F'0) d1 + F'' d1^2 / 2) / F'0, with F and its
+        theta-derivatives at n (F' = -rho (n . u), F'' = -rho' (n . u) - rho (t . u)).
+        Then x = x(n) + x' d + x'' d^2 / 2 (x' = rho t, x'' = rho' t - rho n) and the
+        normal n + t d - n d^2 / 2. The value is the root's; first and second derivatives
+        in any parameter are those of the exact solution (each step adds one order),
+        which the envelope's forward derivative and a gradient of it need. Written at n,
+        no derivative passes through a cosine or through the iteration.
+        """
+        c, s = n[..., 0], n[..., 1]
+        t = jnp.stack([-s, c], -1)
+        h, h1, rho, rho1 = self.normal_form(n)
+        x = h[..., None] * n + h1[..., None] * t
+        nu, tu = dot(n, u), dot(t, u)
+        f = cross(x - p, u)
+        f1 = -rho * nu
+        f2 = -rho1 * nu - rho * tu
+        f1_0 = jax.lax.stop_gradient(f1)
+        d1 = -safe_div(f, f1_0)
+        d = d1 - safe_div((f1 - f1_0) * d1 + 0.5 * f2 * d1 * d1, f1_0)
+        half = 0.5 * d * d
+        x = x + (rho * d + rho1 * half)[..., None] * t - (rho * half)[..., None] * n
+        normal = (1 - half)[..., None] * n + d[..., None] * t
+        return x, normal, dot(x - p, u)
 
     def curvature_radius_at(self, normal):
         """Radius of curvature where the outward normal is the unit vector ``normal``."""
-        return self.curvature_radius(safe_arctan2(normal[..., 1], normal[..., 0]))
+        return self.normal_form(normal)[2]
 
-    def _exit_guess(self, p, u, phi):
-        """A start for the exit solve: the exit from the circle of mean radius."""
-        c = self.pose.center
-        q = p - c
-        b = dot(q, u)
-        disc = b * b - dot(q, q) + self.mean_radius() ** 2
-        s = -b + safe_sqrt(disc)
-        hit = q + s[..., None] * u
-        return phi + jnp.angle(
-            jnp.exp(1j * (safe_arctan2(hit[..., 1], hit[..., 0]) - phi))
-        )
+
+def _turned(c, s, angle):
+    """The unit vector (c, s) turned by ``angle`` (clipped to +-_MAX_TURN), no cosine.
+
+    cos and sin of the angle by their Taylor series to the 8th and 9th power (1e-9 rad
+    at the clip, 1e-16 below 0.02 rad), and the result renormalised: it is a unit vector
+    whatever the angle's error, and the iteration corrects that error at its next step.
+    """
+    a = jnp.clip(angle, -_MAX_TURN, _MAX_TURN)
+    a2 = a * a
+    ca = 1 - a2 / 2 * (1 - a2 / 12 * (1 - a2 / 30 * (1 - a2 / 56)))
+    sa = a * (1 - a2 / 6 * (1 - a2 / 20 * (1 - a2 / 42 * (1 - a2 / 72))))
+    c, s = c * ca - s * sa, s * ca + c * sa
+    norm = jnp.sqrt(c * c + s * s)
+    return c / norm, s / norm
 
 
 def _exit_distance_quadratic(a, b, c):
@@ -245,7 +348,7 @@ class Circle(AbstractWall):
     def local_support(self, phi):
         return self.radius + 0.0 * phi
 
-    def exit_hit(self, p, u):
+    def exit_hit(self, p, u, normal=None):
         q = p - self.pose.center
         s = _exit_distance_quadratic(dot(u, u), dot(q, u), dot(q, q) - self.radius**2)
         hit = q + s[..., None] * u
@@ -292,7 +395,7 @@ class Ellipse(AbstractWall):
         c, s = jnp.cos(self.pose.rotation), sign * jnp.sin(self.pose.rotation)
         return jnp.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
 
-    def exit_hit(self, p, u):
+    def exit_hit(self, p, u, normal=None):
         q = self._rotate(p - self.pose.center, -1.0)
         w = self._rotate(u, -1.0)
         inv = jnp.stack([1 / self.a**2, 1 / self.b**2])
@@ -347,15 +450,19 @@ class Fourier(AbstractWall):
         return self.r0 + self._orders(jnp.cos(phi), jnp.sin(phi))[0]
 
     def _orders(self, c1, s1):
-        """The orders' sum and its slope, (sum c_k cos k phi + s_k sin k phi, its
-        derivative in phi), from cos phi and sin phi by the angle-addition recurrence."""
+        """The orders' sum g = sum c_k cos k phi + s_k sin k phi, g', g + g'' and
+        g' + g''' (their parts of h, h', rho and rho'), from cos phi and sin phi by the
+        angle-addition recurrence. (XLA drops the parts a caller does not use.)"""
         ck, sk = c1, s1
-        even = odd = 0.0 * c1
+        even = odd = curv = curv1 = 0.0 * c1
         for j in range(self.c.shape[0]):
+            k = j + 2
             ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
-            even = even + self.c[j] * ck + self.s[j] * sk
-            odd = odd + (j + 2) * (self.s[j] * ck - self.c[j] * sk)
-        return even, odd
+            term = self.c[j] * ck + self.s[j] * sk
+            slope = k * (self.s[j] * ck - self.c[j] * sk)
+            even, odd = even + term, odd + slope
+            curv, curv1 = curv + (1 - k * k) * term, curv1 + (1 - k * k) * slope
+        return even, odd, curv, curv1
 
     def _support_and_slope(self, theta):
         h, h1, _ = self._closed_form(theta)
@@ -365,15 +472,24 @@ class Fourier(AbstractWall):
         """(h, h', (cos theta, sin theta)) of the posed wall at ``theta``, from one cosine
         and one sine of theta: the generic forms (forward-mode derivatives of ``support``)
         evaluate the trigonometry of theta and of theta - rotation several times over, on
-        every ray. (h'' stays the generic derivative of this: in a try-out, not kept, a
-        closed form of it inside the exit solve's loop made three bounces 3x slower.)"""
+        every ray. The exit solve needs no theta at all: see ``normal_form``."""
         c, s = jnp.cos(theta), jnp.sin(theta)
+        h, h1, _, _ = self._posed(c, s)
+        return h, h1, (c, s)
+
+    def _posed(self, c, s):
+        """(h, h', rho, rho') of the posed wall where the normal is (c, s)."""
         cr, sr = jnp.cos(self.pose.rotation), jnp.sin(self.pose.rotation)
         # cos and sin of phi = theta - rotation by angle addition
-        even, odd = self._orders(c * cr + s * sr, s * cr - c * sr)
+        even, odd, curv, curv1 = self._orders(c * cr + s * sr, s * cr - c * sr)
         cx, cy = self.pose.center[0], self.pose.center[1]
-        # the centre's part: centre . n and its slope
-        return self.r0 + even + c * cx + s * cy, odd + c * cy - s * cx, (c, s)
+        # the centre's part: centre . n and its slope (a translation adds nothing to rho)
+        return (self.r0 + even + c * cx + s * cy, odd + c * cy - s * cx, self.r0 + curv,
+                curv1)
+
+    def normal_form(self, normal):
+        # From the normal's own components: no angle, no cosine (the exit solve's loop).
+        return self._posed(normal[..., 0], normal[..., 1])
 
     def point(self, theta):
         h, h1, (c, s) = self._closed_form(theta)
