@@ -67,7 +67,8 @@ def main():
         print("  frame scale per photo (+x%: the outline's radius was x% short): "
               + ", ".join(f"{100 * math.expm1(float(s.log_scale)):+.3f}%" for s in res.sources)
               + "; noise " + ", ".join(f"{v * px:.3f}" for v in res.noise)
-              + f" px; render + source fits {t1 - t0:.0f} s, joint fit {t2 - t1:.0f} s")
+              + f" px; render + source fits {t1 - t0:.0f} s, joint fit {t2 - t1:.0f} s ("
+              + ", ".join(f"{k} {v:.0f} s" for k, v in res.seconds.items()) + ")")
         if family == "ellipse":
             w = res.wall
             da, db = float(w.a) / float(truth.a) - 1, float(w.b) / float(truth.b) - 1

@@ -23,6 +23,7 @@ wall, the grid again, and the stages from the best walls in turn. A fit that end
 photo's caustics missing its ridges (``min_inliers``) is reported as not converged.
 """
 import dataclasses
+import time
 
 import equinox as eqx
 import jax
@@ -320,6 +321,8 @@ class CavityFit:
             on the fitted caustics.
         converged, message: the verdict ("" when converged).
         cost, start_cost, steps: of the kept try; tries: the starts the stages ran from.
+        seconds: wall time of the fit's stages ("search" (the starts), "tries" (the
+            stages from them), "sigmas"), compilation included where it happened.
     """
 
     wall: eqx.Module
@@ -335,6 +338,7 @@ class CavityFit:
     start_cost: float
     steps: int
     tries: int
+    seconds: dict = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -392,9 +396,19 @@ def fit_cavity(photos: list[FitProblem], template: Ellipse | Fourier, sources: l
     noise = photo_stats(y0, joint.at(o.stages[-1][0], stacked.noise, True))[0]
     noise = jnp.maximum(noise, 1e-9 * radius)
     first = joint.at(o.stages[0][0], noise, True)
+    clock = [time.perf_counter()]
+
+    def lap():
+        clock.append(time.perf_counter())
+        return clock[-1] - clock[-2]
+
     starts = _search_starts(y0, joint, first, o) if search else [y0]
+    seconds = {"search": lap()}
     best, steps, tried = _run_tries(starts, joint, first, noise, radius, search, o)
-    return _result(best, stacked, template, len(photos), steps, tried, o)
+    seconds["tries"] = lap()
+    result = _result(best, stacked, template, len(photos), steps, tried, o)
+    seconds["sigmas"] = lap()
+    return dataclasses.replace(result, seconds=seconds)
 
 
 def _better_sources(y, joint, first, o):

@@ -45,7 +45,8 @@ _NEWTON_TOLERANCE = 1e-9
 # only confirms it (benchmarks/bench_caustic.py prints the throughput).
 _FREE_STEPS = 4
 # A Newton step turns the normal by a rotation of at most this (radians); the rotation's
-# Taylor series below is good to 1e-9 rad there, and a step's error is the next step's.
+# Taylor series below turns it by 2e-7 rad less there (1e-10 at 0.5, 4e-13 at 0.3), and
+# a step's error is only the next step's start: the iteration converges all the same.
 _MAX_TURN = 1.0
 
 
@@ -311,9 +312,10 @@ class AbstractWall(eqx.Module):
 def _turned(c, s, angle):
     """The unit vector (c, s) turned by ``angle`` (clipped to +-_MAX_TURN), no cosine.
 
-    cos and sin of the angle by their Taylor series to the 8th and 9th power (1e-9 rad
-    at the clip, 1e-16 below 0.02 rad), and the result renormalised: it is a unit vector
-    whatever the angle's error, and the iteration corrects that error at its next step.
+    cos and sin of the angle by their Taylor series to the 8th and 9th power (an angle
+    short by 2e-7 rad at the clip, 1e-17 at 0.1 rad), and the result renormalised: it is
+    a unit vector whatever the angle's error, and the iteration corrects that error at
+    its next step.
     """
     a = jnp.clip(angle, -_MAX_TURN, _MAX_TURN)
     a2 = a * a
