@@ -121,52 +121,80 @@ def test_fourier_normal_form_matches_the_series_differentiated_by_hand():
         np.testing.assert_allclose(g, w, atol=1e-12)
 
 
-# Walls near their convexity limit too: rho down to 0.4 and 1.0 (r0 = 10).
+# Walls near their convexity limit too: rho down to 0.4 and 0.1 (r0 = 10).
 EXIT_WALLS = {
     "fourier": dict(**FOURIER, rotation=0.3, center=(0.5, -0.5)),
     "fourier, rho 0.4": dict(r0=10.0, c=[3.2], s=[0.0], rotation=0.7, center=(-1.0, 0.5)),
+    "fourier, rho 0.1": dict(r0=10.0, c=[3.3], s=[0.0]),
     "fourier, order 4, rho 1": dict(r0=10.0, c=[0.0, 0.0, 0.6], s=[0.0, 0.0, 0.0]),
 }
 
 
-def bisected_exit(params, p, u, steps=200):
-    """The exit's normal angle by bisection of det(x(theta) - p, u) on the half turn
-    n . u > 0, where it falls monotonically; x from the series differentiated by hand."""
-    phi = np.arctan2(u[1], u[0])
+def _exit_wall(params):
+    return Fourier(params["r0"], params["c"], params["s"],
+                   pose=Pose(params.get("center", (0.0, 0.0)), params.get("rotation", 0.0)))
+
+
+def bisected_exit(params, p, u, steps=100):
+    """The exits' normal angles (M,) by bisection of det(x(theta) - p, u) on the half
+    turn n . u > 0, where it falls monotonically; x from the series differentiated by
+    hand. p, u: (M, 2)."""
+    phi = np.arctan2(u[:, 1], u[:, 0])
     lo, hi = phi - np.pi / 2, phi + np.pi / 2
     for _ in range(steps):
         mid = 0.5 * (lo + hi)
-        h, h1, _ = (v[0] for v in fourier_closed_form(np.array([mid]), **params))
-        x = h * np.array([np.cos(mid), np.sin(mid)]) + h1 * np.array([-np.sin(mid), np.cos(mid)])
-        f = (x[0] - p[0]) * u[1] - (x[1] - p[1]) * u[0]
-        lo, hi = (mid, hi) if f > 0 else (lo, mid)
+        h, h1, _ = fourier_closed_form(mid, **params)
+        x = h * np.cos(mid) - h1 * np.sin(mid)
+        y = h * np.sin(mid) + h1 * np.cos(mid)
+        f = (x - p[:, 0]) * u[:, 1] - (y - p[:, 1]) * u[:, 0]
+        lo, hi = np.where(f > 0, mid, lo), np.where(f > 0, hi, mid)
     return 0.5 * (lo + hi)
+
+
+def _assert_exits(params, p, u, normal=None):
+    wall = _exit_wall(params)
+    args = [jnp.asarray(p), jnp.asarray(u)] + ([] if normal is None else [jnp.asarray(normal)])
+    x, n, s = (np.asarray(v) for v in wall.exit_hit(*args))
+    np.testing.assert_allclose(x, p + s[:, None] * u, atol=1e-10)
+    assert np.all(s > 0)
+    want = bisected_exit(params, p, u)
+    got = np.arctan2(n[:, 1], n[:, 0])
+    # float64 rounding of f near the root: ~1e-15 R over a slope rho (n . u) >= 1e-4 R.
+    np.testing.assert_allclose(np.angle(np.exp(1j * (got - want))), 0.0, atol=1e-9)
 
 
 @pytest.mark.parametrize("name", EXIT_WALLS)
 def test_exit_from_a_wall_point_with_its_normal_down_to_grazing_rays(name):
     """The tracer's case: from x(theta0) with the normal there, at angles from head-on
-    to 1e-4 rad off the tangent (chords down to 1e-5 R), the exit is where
-    bisection on the hand-written series puts it (to 1e-15 rad), and never the start
-    point, which is also a root of the exit's equation."""
+    to 1e-4 rad off the tangent (chords down to 1e-5 R), the exit is where bisection on
+    the hand-written series puts it (to 1e-9 rad), never the start point, which is also
+    a root of the exit's equation. 2000 rays: on walls near their convexity limit a
+    clipped Newton step once made a few in a thousand cycle between two wrong angles."""
     params = EXIT_WALLS[name]
-    wall = Fourier(params["r0"], params["c"], params["s"],
-                   pose=Pose(params.get("center", (0.0, 0.0)), params.get("rotation", 0.0)))
     rng = np.random.default_rng(3)
-    theta0 = rng.uniform(-np.pi, np.pi, 24)
-    off = np.pi / 2 - np.concatenate([rng.uniform(0, 1.5, 16), np.full(8, 1e-4)])
+    theta0 = rng.uniform(-np.pi, np.pi, 2000)
+    off = np.pi / 2 - np.concatenate([rng.uniform(0, 1.5, 1500), np.full(500, 1e-4)])
     off *= rng.choice([-1.0, 1.0], off.size)
-    start = np.asarray(wall.point(jnp.asarray(theta0)))
+    start = np.asarray(_exit_wall(params).point(jnp.asarray(theta0)))
     normal = np.stack([np.cos(theta0), np.sin(theta0)], 1)
     u = -np.stack([np.cos(theta0 + off), np.sin(theta0 + off)], 1)  # inward, |off| < pi/2
-    x, n, s = (np.asarray(v) for v in wall.exit_hit(jnp.asarray(start), jnp.asarray(u),
-                                                     jnp.asarray(normal)))
-    np.testing.assert_allclose(x, start + s[:, None] * u, atol=1e-10)
-    assert np.all(s > 0)
-    want = np.array([bisected_exit(params, pi, ui) for pi, ui in zip(start, u)])
-    got = np.arctan2(n[:, 1], n[:, 0])
-    # float64 rounding of f near the root: ~1e-15 R over a slope rho (n . u) >= 1e-4 R.
-    np.testing.assert_allclose(np.angle(np.exp(1j * (got - want))), 0.0, atol=1e-9)
+    _assert_exits(params, start, u, normal)
+
+
+@pytest.mark.parametrize("name", EXIT_WALLS)
+def test_exit_from_interior_points_in_every_direction(name):
+    """From points anywhere inside (a fraction 0 to 1 of the way from the centre to the
+    wall, half of them within 1e-12 to 0.1 of it) in every direction, without a normal:
+    the start from the mean circle."""
+    params = EXIT_WALLS[name]
+    rng = np.random.default_rng(4)
+    wall = _exit_wall(params)
+    center = np.asarray(wall.pose.center)
+    rim = np.asarray(wall.point(jnp.asarray(rng.uniform(-np.pi, np.pi, 2000))))
+    fraction = np.concatenate([rng.uniform(0, 1, 1000), 1 - 10 ** rng.uniform(-12, -1, 1000)])
+    p = center + fraction[:, None] * (rim - center)
+    angle = rng.uniform(-np.pi, np.pi, 2000)
+    _assert_exits(params, p, np.stack([np.cos(angle), np.sin(angle)], 1))
 
 
 def test_exit_second_derivatives_match_central_differences():

@@ -36,8 +36,10 @@ from caustic_fit.optics.numerics import (
 __all__ = ["AbstractWall", "Circle", "Ellipse", "Fourier", "Pose", "check_convex"]
 
 # The exit solve's bracketed Newton iteration stops once no normal turns by more than the
-# tolerance (or after the step limit, which bisection alone would meet to 1e-9 rad); the
-# second-order correction in ``exit_hit`` then takes the error to machine precision.
+# tolerance, or after the step limit: every step that Newton does not take halves the
+# bracket, and a taken step lies strictly inside it, so the bracket never stops shrinking
+# unless Newton converges; the second-order correction in ``exit_hit`` then takes the
+# error to machine precision.
 _NEWTON_STEPS = 60
 _NEWTON_TOLERANCE = 1e-9
 # Newton steps taken before the bracketed loop, without its bookkeeping: from the start
@@ -45,8 +47,8 @@ _NEWTON_TOLERANCE = 1e-9
 # only confirms it (benchmarks/bench_caustic.py prints the throughput).
 _FREE_STEPS = 4
 # A Newton step turns the normal by a rotation of at most this (radians); the rotation's
-# Taylor series below turns it by 2e-7 rad less there (1e-10 at 0.5, 4e-13 at 0.3), and
-# a step's error is only the next step's start: the iteration converges all the same.
+# Taylor series below turns it by 2e-7 rad less there (1e-10 at 0.5, 4e-13 at 0.3), which
+# only moves the next step's start. The bracketed loop bisects instead of a clipped step.
 _MAX_TURN = 1.0
 
 
@@ -252,9 +254,14 @@ class AbstractWall(eqx.Module):
             hi_c, hi_s = jnp.where(up, hi_c, c), jnp.where(up, hi_s, s)
             step = -safe_div(f, f1)
             nc, ns = _turned(c, s, step)
-            # Within the bracket (an arc of less than a half turn), or a step too small
-            # to matter: rounding in the test must not throw a converged lane out.
-            inside = (lo_c * ns - lo_s * nc >= 0) & (nc * hi_s - ns * hi_c >= 0)
+            # Newton's step is taken where it lands strictly inside the bracket (an arc of
+            # less than a half turn) and was not clipped; else the bracket is halved. A
+            # step onto a bracket end would let the iterate cycle between the two ends
+            # without the bracket ever shrinking (clipped steps do that on walls near
+            # their convexity limit). A step too small to matter is always taken: rounding
+            # in the test must not throw a converged lane out.
+            inside = ((lo_c * ns - lo_s * nc > 0) & (nc * hi_s - ns * hi_c > 0)
+                      & (jnp.abs(step) < _MAX_TURN))
             inside = inside | (jnp.abs(step) < _NEWTON_TOLERANCE)
             mid_c, mid_s = lo_c + hi_c, lo_s + hi_s
             mid = jnp.sqrt(jnp.maximum(mid_c * mid_c + mid_s * mid_s, 1e-300))
