@@ -175,11 +175,8 @@ class AbstractWall(eqx.Module):
         trigonometry, which is what makes its exit solve cheap.
         """
         theta = safe_arctan2(normal[..., 1], normal[..., 0])
-
-        def derivatives(theta):
-            return self.support_derivatives(theta)
-
-        (h, h1, h2), (_, _, h3) = jax.jvp(derivatives, (theta,), (jnp.ones_like(theta),))
+        (h, h1, h2), (_, _, h3) = jax.jvp(self.support_derivatives, (theta,),
+                                          (jnp.ones_like(theta),))
         return h, h1, h + h2, h1 + h3
 
     def exit_hit(self, p, u, normal=None):
