@@ -6,7 +6,7 @@ import pytest
 from caustic_fit import render, truth
 from caustic_fit.errors import InputError
 from caustic_fit.photo import outline
-from caustic_fit.photo.ellipse import parse_outline
+from caustic_fit.photo.ellipse import ImageEllipse, parse_outline
 from caustic_fit.photo.image import to_luminance
 from caustic_fit.photo.plane import plane_map
 
@@ -267,3 +267,33 @@ def test_normal_edges_of_no_points_is_empty():
     pts, found = outline.normal_edges(np.zeros((40, 40), np.float32), np.zeros((0, 2)),
                                       np.zeros((0, 2)), 3.0)
     assert pts.shape == (0, 2) and found.shape == (0,)
+
+
+def _arc_edges(ell, start, stop, n=720):
+    """Edge points of ``ell`` on the arc from ``start`` to ``stop`` (fractions of a turn of
+    its parameter, v down: 0.75 is its top for angle 0), gradients along its normals."""
+    p, nrm = ell.points(n)
+    s = np.arange(n) / n
+    on = (s >= start) & (s < stop)
+    return p[on], nrm[on]
+
+
+RIM = ImageEllipse.make((400.0, 400.0), (300.0, 290.0), 0.0)
+
+
+@pytest.mark.parametrize("ell, arc, seen", [
+    # a rim band's inner edge: the same gap all round, edges all round
+    (RIM.scaled(0.95), (0.0, 1.0), True),
+    # an oblique view's floor: the rim's curve 40 px nearer the viewer, seen on the far
+    # side where it lies inside the rim, hidden where it crosses it
+    (ImageEllipse.make((400.0, 440.0), (300.0, 290.0), 0.0), (0.6, 0.9), True),
+    # an ellipse inside the rim, touching it at the top, 40 px inside at the bottom: with
+    # its edges at the bottom it is a lower curve's far side...
+    (ImageEllipse.make((400.0, 380.0), (296.0, 270.0), 0.0), (0.1, 0.4), True),
+    # ...with them at the top, where it meets the rim, they are the rim's (the partial fit
+    # of a lobed wall's outline that bench_fit_cavity's first Fourier photo gave)
+    (ImageEllipse.make((400.0, 380.0), (296.0, 270.0), 0.0), (0.65, 0.85), False),
+])
+def test_a_plane_candidate_must_be_seen_apart_from_the_rim(ell, arc, seen):
+    pts, grad = _arc_edges(ell, *arc)
+    assert outline.seen_apart(ell, RIM, pts, grad) is seen

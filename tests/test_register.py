@@ -9,9 +9,9 @@ from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.image import to_luminance
 from caustic_fit.photo.outline import find_outlines
 from caustic_fit.photo.plane import footprint_ellipse, plane_map
-from caustic_fit.photo.register import register_wall
+from caustic_fit.photo.register import register_wall, trace_outline
 from caustic_fit.pipeline import load_settings, measure, population
-from caustic_fit.pipeline.cavity import outline_wall
+from caustic_fit.pipeline.cavity import TRACE_ORDER, outline_wall, traced_wall
 from caustic_fit.pipeline.measure import photo_ridges, similarity_map
 from caustic_fit.truth import map_error
 
@@ -113,3 +113,53 @@ def test_a_wall_to_be_fitted_is_mapped_by_its_outline_not_laid_onto_the_edges():
     m = measure(lum, start, load_settings("fit-cavity"), outline, similarity=True)
     np.testing.assert_allclose(m.plane_map.H, similarity_map(outline, start).H)
     assert len(m.points) > 200
+
+
+def _turned(wall, turn):
+    """A Fourier wall's (c, s) (orders 2..K) in a frame turned by ``turn`` (rad): order k's
+    phase by k turn (h(theta - turn))."""
+    k = np.arange(2, 2 + wall.c.shape[0])
+    z = (np.asarray(wall.c) + 1j * np.asarray(wall.s)) * np.exp(1j * k * turn)
+    return z.real, z.imag
+
+
+def test_traced_wall_of_an_exact_curve():
+    """A lobed wall's curve under a known similarity (7 px/mm, v down): the wall and the
+    map back within 1e-4 mm and 1e-3 px (the support taken as the largest projection of
+    4096 curve points, short of the true by R (pi / 4096)^2 / 2 = 1e-5 mm)."""
+    from caustic_fit.optics.wall import Fourier
+
+    wall = Fourier(40.0, np.array([0.3, 0.6, -0.3]), np.array([-0.2, 0.8, 0.72]))
+    theta = np.linspace(-np.pi, np.pi, 4096, endpoint=False)
+    xy = np.asarray(wall.point(theta))
+    curve = np.array([310.0, 295.0]) + 7.0 * xy * np.array([1.0, -1.0])
+    ell, got = traced_wall(curve, 40.0, 4)
+    np.testing.assert_allclose(np.r_[got.c, got.s], np.r_[wall.c, wall.s], atol=1e-4)
+    H = similarity_map(ell, got).H
+    np.testing.assert_allclose(H[:2, 2], [310.0, 295.0], atol=1e-3)
+    np.testing.assert_allclose(np.diag(H)[:2], [7.0, -7.0], rtol=1e-5)
+
+
+def test_trace_outline_follows_the_lobes(lobed):
+    """The outline traced with a free shape (fit-cavity's start for a lobed wall): the
+    wall's lobes in the picture's frame (the truth's turned by the camera) within 0.03 mm
+    (0.18 px at 6 px/mm: the refinement's accuracy on renders, bench_outline; measured
+    0.005-0.012 mm), where the outline's ellipse as a wall has none (0.8-1 mm off), and the
+    traced wall's map puts its curve within 0.5 px of the true floor edge."""
+    scene, lum = lobed
+    ell, _ = find_outlines(lum)
+    order = scene.wall.c.shape[0] + 1
+    curve = trace_outline(lum, ell, TRACE_ORDER * order)
+    assert curve is not None
+    anchor, wall = traced_wall(curve, float(scene.wall.mean_radius()), order)
+    c, s = _turned(scene.wall, float(scene.camera.rotation))
+    np.testing.assert_allclose(np.r_[wall.c, wall.s], np.r_[c, s], atol=0.03)
+    ellipse_wall = outline_wall(ell, similarity_map(ell, scene.wall), "fourier", order)
+    assert np.abs(np.r_[ellipse_wall.c, ellipse_wall.s] - np.r_[c, s]).max() > 0.5
+    theta = np.linspace(-np.pi, np.pi, 720, endpoint=False)
+    got = similarity_map(anchor, wall).to_image(np.asarray(wall.point(theta)))
+    true = np.asarray(scene.camera.project(np.c_[np.asarray(scene.wall.point(theta)),
+                                                 np.zeros(720)]))
+    # the traced frame is turned with the picture: compare the curves, not the points
+    gap = np.min(np.linalg.norm(got[:, None] - true[None], axis=2), axis=1)
+    assert gap.max() < 0.5

@@ -13,10 +13,12 @@ by more than the ridge points are (an ellipse fitted to a wall that is none), an
 the frame scale held that error went into the wall's axes.
 
 The start: for an ellipse the outline's wall is close, and the stages (``STAGES``: a wide
-Cauchy scale, then the fit's own) take it from there. A Fourier wall of order 3 or more has
-its curvature far off in the outline's wall (its higher orders are not in an ellipse, and
-rho = h + h'' weighs order k by k^2 - 1), which deforms every caustic; from there the joint
-fit lands in a wrong basin, even from the true sources. So ``fit_cavity`` searches first:
+Cauchy scale, then the fit's own) take it from there; for a Fourier wall so is the
+outline traced with its lobes (``pipeline.outline_start``). A Fourier wall of order 3 or
+more has its curvature far off in an outline's ellipse (its higher orders are not in an
+ellipse, and rho = h + h'' weighs order k by k^2 - 1), which deforms every caustic; from
+there the joint fit lands in a wrong basin, even from the true sources. So from such a
+template (``needs_search``) ``fit_cavity`` searches first:
 each photo's source at a wide Cauchy scale (``search_sources``), then orders 3 and 4 over a
 grid of walls ranked by their joint cost (``search_wall``), the sources again with the best
 wall, the grid again, and the stages from the best walls in turn. A fit that ends with a
@@ -195,11 +197,13 @@ def search_sources(photos, wall, scale):
     return out
 
 
-def needs_search(family, order):
-    """Whether ``fit_cavity`` searches for its start by default (and ``estimate_photo``
-    fits the sources wide): a Fourier wall (``family`` "fourier") of ``order`` 3 or more,
-    whose higher orders the outline (an ellipse) does not see."""
-    return family == "fourier" and order >= 3
+def needs_search(wall):
+    """Whether ``fit_cavity`` searches for its start from ``wall`` by default (and
+    ``estimate_cavity_photo`` fits the sources wide): a Fourier wall of order 3 or more
+    without terms above order 2 (the outline's ellipse as a Fourier wall: its curvature
+    is far off the wall's, rho = h + h'' weighing order k by k^2 - 1)."""
+    return (isinstance(wall, Fourier) and wall.c.shape[0] >= 2
+            and not np.any(np.asarray(wall.c[1:])) and not np.any(np.asarray(wall.s[1:])))
 
 
 def _ring(radius, amplitudes, phases):
@@ -272,8 +276,8 @@ class CavityFitOptions:
             ``distances``). After each stage every photo's noise (the prior rows' weight
             and the coverage rows' dead zone) is measured again about the fit.
         search: whether to search for a start first (True, False, or "auto": for a
-            Fourier wall of order 3 or more, whose higher orders the outline does not
-            see): each photo's source again with the template held at the Cauchy scale
+            Fourier template of order 3 or more without terms above order 2, an
+            outline's ellipse, ``needs_search``): each photo's source again with the template held at the Cauchy scale
             ``search_scale`` (fraction of R; ``search_sources``; per photo the better of
             the two starts at the first stage's scale is kept), then the wall over a grid
             of its higher orders (``search_wall``), and the stages from the best ``tries``
@@ -388,8 +392,7 @@ def fit_cavity(photos: list[FitProblem], template: Ellipse | Fourier, sources: l
     joint = _Joint(photos, stacked, template, jnp.stack([radius, o.size_sigma * radius]))
     search = o.search
     if search == "auto":
-        search = isinstance(template, Fourier) and needs_search("fourier",
-                                                                template.c.shape[0] + 1)
+        search = needs_search(template)
     # Every photo's noise (the prior rows' weight, the coverage rows' dead zone) measured
     # at the start, at the fit's own scale: the given problems carry their source fit's,
     # which depends on the scale that fit ran at.

@@ -65,7 +65,7 @@ from caustic_fit.photo.plane import circle_poses
 __all__ = ["NO_OUTLINE", "SECTORS", "WORK_PX", "batch_coverage", "bright_arc", "choose_plane",
            "edge_points", "ellipse_params", "find_outline", "find_outlines", "inner_band_edge",
            "normal_edges",
-           "ransac_candidates", "refine", "seam_below_rim", "seen_all_round"]
+           "ransac_candidates", "refine", "seam_below_rim", "seen_all_round", "seen_apart"]
 
 WORK_PX = 800  # the longest side of the copy the RANSAC search runs on
 SECTORS = 72
@@ -310,7 +310,41 @@ def _band_edges(outer, inner):
             and (turn <= 10 or b / a > 0.95))
 
 
-def choose_plane(cands, cavity_aspect=1.0):
+def _gap_inside(rim, pts):
+    """(P,) how far each point lies inside the ``rim`` ellipse, px (Sampson; < 0 outside)."""
+    x, y = rim.local(pts)
+    a, b = rim.axes
+    f = (x / a) ** 2 + (y / b) ** 2 - 1
+    return -f / np.maximum(np.hypot(2 * x / a ** 2, 2 * y / b ** 2), 1e-12)
+
+
+def seen_apart(ell, rim, pts, grad, tol=1.0, share=0.25):
+    """Whether a candidate for the plane's outline inside ``rim`` is seen by edges of its
+    own, not the rim's.
+
+    The image of the wall's curve lower down is seen where it lies inside the rim, and
+    farthest inside on its visible side (the far side in an oblique view; all round, the
+    same gap, for a rim band's inner edge); where it meets the rim it is hidden behind the
+    near wall. So the median gap to the rim at its inlier edges is a fair share of its
+    largest gap. An ellipse whose edges lie where it touches the rim (a partial fit to
+    the rim's own edge of a wall that is no ellipse, through a glint or two) is not.
+
+    Arguments:
+        ell, rim: ``ImageEllipse``s. pts, grad: (P, 2) edge points and unit gradients
+            (``edge_points``) of the image the candidates came from. tol: inlier
+            distance, px. share: the least median gap, as a fraction of the largest.
+
+    Returns:
+        bool.
+    """
+    inl, _ = _support(ell, pts, grad, tol)
+    if inl.sum() < 6:
+        return False
+    largest = float(_gap_inside(rim, ell.points(360)[0]).max())
+    return largest > 0 and float(np.median(_gap_inside(rim, pts[inl]))) >= share * largest
+
+
+def choose_plane(cands, cavity_aspect=1.0, edges=None):
     """The plane's outline and the rim among RANSAC candidates (module docstring, step 3).
 
     Arguments:
@@ -318,6 +352,8 @@ def choose_plane(cands, cavity_aspect=1.0):
         cavity_aspect: minor / major axis of the cavity's footprint (1 for a circle): it
             sets the rim's tilt, and with it how far the plane's outline may lie off the
             rim's centre.
+        edges: (pts, grad) of ``edge_points`` on the candidates' image, or None: with
+            them a candidate must be seen apart from the rim (``seen_apart``).
 
     Returns:
         (plane, rim) ``ImageEllipse``s, the same one when no smaller candidate fits (a
@@ -345,6 +381,8 @@ def choose_plane(cands, cavity_aspect=1.0):
             continue
         if off > 0.03 * a and abs(du * math.cos(t) + dv * math.sin(t)) < 0.9 * off:
             continue  # displaced, but not along the minor axis: no image of the same curve
+        if edges is not None and not seen_apart(e, rim, *edges):
+            continue
         if e.axes[0] * e.axes[1] < pick.axes[0] * pick.axes[1]:
             pick = e
     return pick, rim
@@ -628,7 +666,7 @@ def find_outlines(lum, cavity_aspect=1.0, rng=None, rounds=8):
     f = min(1.0, WORK_PX / max(H, W))
     small = cv2.resize(lum, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1 else lum
     cands = ransac_candidates(small, rng=rng, rounds=rounds)
-    pick, rim = choose_plane(cands, cavity_aspect)
+    pick, rim = choose_plane(cands, cavity_aspect, edge_points(small)[:2])
     # a caustic's bright arc may pass for the plane's outline in an oblique view; the
     # inner edge of a narrow bright rim band looks the same to ``bright_arc``
     suspect = pick is not None and pick is not rim and not _band_edges(rim, pick)

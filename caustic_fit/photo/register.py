@@ -38,10 +38,10 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
-from caustic_fit.photo.outline import normal_edges
+from caustic_fit.photo.outline import _blurred_profiles, normal_edges
 from caustic_fit.photo.plane import PlaneMap, footprint_ellipse
 
-__all__ = ["Registration", "register_wall"]
+__all__ = ["Registration", "register_wall", "trace_outline"]
 
 _F = np.diag([1.0, -1.0])  # cavity (x, y up) -> pixels (u, v down)
 _TURNS = np.radians(np.arange(0.0, 360.0, 2.0))
@@ -285,3 +285,79 @@ def register_wall(lum, wall, ellipse):
     return Registration(PlaneMap(H, "affine"), float(keep.mean()),
                         float(np.sqrt(np.mean(res[keep] ** 2))),
                         _placed(xf, nf, scale, turn, shift)[0])
+
+
+# The outline traced with a free shape (``trace_outline``): the search's half-lengths, as
+# fractions of the mean radius (wide first: an ellipse fitted to part of a lobed wall's
+# outline strays from the rest by several percent of the radius), and the edges beyond
+# this many robust sigmas of a fit left out of the next.
+_TRACE_HALVES = (0.05, 0.03, 0.015, 0.012, 0.012)
+_TRACE_SIGMAS = 3.0
+
+
+def _radius_basis(phi, order):
+    """(N, 2 order + 1) the Fourier basis 1, cos k phi, sin k phi (k = 1..order)."""
+    k = np.arange(1, order + 1)
+    return np.concatenate([np.ones((len(phi), 1)), np.cos(np.outer(phi, k)),
+                           np.sin(np.outer(phi, k))], 1)
+
+
+def trace_outline(lum, ellipse, order, n=_NORMALS, halves=_TRACE_HALVES):
+    """The outline of a top-down photo as a closed curve of free shape: its radius about
+    the ellipse's centre a Fourier series of ``order``, laid onto the image's edges.
+
+    An ellipse cannot follow a lobed wall's outline, and where the wall's shape is what
+    is wanted (fit-cavity) there is no known curve to register (``register_wall``). From
+    ``ellipse``, along ``n`` normals of the current curve, the edge within a half-length
+    of ``halves`` (fractions of the mean radius, wide to narrow; ``outline.normal_edges``),
+    and the radius's series fitted to the edges by least squares, the edges beyond 3
+    robust sigmas of the fit left out, three times per half-length. The edges keep the
+    polarity the outline has at the start (brighter inside or outside, by the median).
+
+    Arguments:
+        lum: (H, W) float32 linear luminance. ellipse: the outline's ``ImageEllipse``
+            (``outline.find_outlines`` or by hand). order: the series' order (twice the
+            wall's Fourier order follows its support's lobes to second order).
+
+    Returns:
+        (n, 2) points of the closed curve, px, in order of angle about the ellipse's
+        centre; None where fewer than half the normals hold an edge (nothing raised).
+    """
+    c = np.asarray(ellipse.center, float)
+    phi = np.linspace(-np.pi, np.pi, n, endpoint=False)
+    d = np.stack([np.cos(phi), np.sin(phi)], 1)
+    x, y = ellipse.local(c + d)  # the ellipse's radius along each direction
+    r = 1.0 / np.hypot(x / ellipse.axes[0], y / ellipse.axes[1])
+    basis = _radius_basis(phi, order)
+    coef = np.linalg.lstsq(basis, r, rcond=None)[0]
+    size = float(np.sqrt(ellipse.axes[0] * ellipse.axes[1]))
+    k = np.arange(1, order + 1)
+    polarity = 0
+    for half in halves:
+        r = basis @ coef
+        dr = (np.sin(np.outer(phi, k)) * -k) @ coef[1:order + 1] \
+            + (np.cos(np.outer(phi, k)) * k) @ coef[order + 1:]
+        p = c + r[:, None] * d
+        tangent = dr[:, None] * d + r[:, None] * np.stack([-d[:, 1], d[:, 0]], 1)
+        nrm = np.stack([tangent[:, 1], -tangent[:, 0]], 1)
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        if polarity == 0:
+            # the outline's polarity, held from then on: a rim band's other edge, within
+            # the wide search, has the opposite one
+            near, held = normal_edges(lum, p, nrm, 3.0)
+            q = near[held, None, :] + np.array([-2.0, 2.0])[None, :, None] * nrm[held, None, :]
+            across = np.diff(_blurred_profiles(lum, q, 1.0), axis=1)[:, 0]
+            polarity = 1 if np.median(across) > 0 else -1
+        pts, found = normal_edges(lum, p, nrm, half * size, polarity=polarity)
+        if found.mean() < _HELD:
+            return None
+        q = pts - c
+        rad, ang = np.hypot(q[:, 0], q[:, 1]), np.arctan2(q[:, 1], q[:, 0])
+        B = _radius_basis(ang, order)
+        keep = found
+        for _ in range(3):
+            coef = np.linalg.lstsq(B[keep], rad[keep], rcond=None)[0]
+            res = rad - B @ coef
+            mad = 1.4826 * np.median(np.abs(res[keep])) + 1e-3
+            keep = found & (np.abs(res) < max(_TRACE_SIGMAS * mad, 0.3))
+    return c + (basis @ coef)[:, None] * d

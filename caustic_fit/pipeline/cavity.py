@@ -10,13 +10,20 @@ import numpy as np
 
 from caustic_fit.fit.cavity import SEARCH_SCALE, CavityFitOptions, fit_cavity, needs_search
 from caustic_fit.optics.wall import Ellipse, Fourier, Pose
+from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.outline import find_outline
 from caustic_fit.photo.plane import footprint_ellipse
+from caustic_fit.photo.register import trace_outline
 from caustic_fit.pipeline.estimate import estimate_photo, finite_or_null
 from caustic_fit.pipeline.measure import px_per_unit, similarity_map
 from caustic_fit.specs import wall_to_dict
 
-__all__ = ["cavity_doc", "estimate_cavity_photo", "fit_photos", "outline_wall", "support_px"]
+__all__ = ["TRACE_ORDER", "cavity_doc", "estimate_cavity_photo", "fit_photos", "outline_start",
+           "outline_wall", "support_px", "traced_wall"]
+
+# The traced outline's radius series has this many times the wall's Fourier order: its
+# lobes in the radius to second order in their size.
+TRACE_ORDER = 2
 
 
 def outline_wall(ellipse, pmap, family, order=None):
@@ -35,6 +42,41 @@ def outline_wall(ellipse, pmap, family, order=None):
     return Fourier(r0, c, sn, pose=Pose(centre, 0.0))
 
 
+def traced_wall(curve, radius, order, samples=360):
+    """The Fourier wall of ``order`` and mean radius ``radius`` whose shape is a traced
+    outline's (``photo.register.trace_outline``), and the ``ImageEllipse`` that anchors
+    its similarity map: the curve's centre (its support's order-1 terms) and its mean
+    radius (order 0), the order-2 terms as its axes and angle. With both,
+    ``measure.similarity_map(ellipse, wall)`` maps the wall onto the curve.
+
+    Arguments:
+        curve: (n, 2) px, the closed curve in order. radius: the wall's mean radius
+            (the spec's; the caustic is scale-free). order: the wall's Fourier order.
+
+    Returns:
+        (ImageEllipse, Fourier), or None where the curve's wall is not convex.
+    """
+    q = np.asarray(curve, float) * np.array([1.0, -1.0])  # y up
+    q0 = q.mean(axis=0)
+    theta = np.linspace(-np.pi, np.pi, samples, endpoint=False)
+    n = np.stack([np.cos(theta), np.sin(theta)], 1)
+    h = np.max((q - q0) @ n.T, axis=0)  # the support function about q0, px
+    k = np.arange(order + 1)
+    cos, sin = np.cos(np.outer(k, theta)), np.sin(np.outer(k, theta))
+    ck, sk = 2 * cos @ h / samples, 2 * sin @ h / samples
+    mean_px = ck[0] / 2
+    centre = q0 + np.array([ck[1], sk[1]])
+    d, psi = math.hypot(ck[2], sk[2]), math.atan2(sk[2], ck[2]) / 2
+    e = (d / mean_px) ** 2  # the ellipse's axes about a mean that makes its perimeter's
+    m = mean_px / (1 + 3 * e / (10 + math.sqrt(4 - 3 * e)))  # (Ramanujan) the curve's
+    ellipse = ImageEllipse.make((centre[0], -centre[1]), (m + d, m - d), -math.degrees(psi))
+    scale = mean_px / radius
+    wall = Fourier(radius, ck[2:] / scale, sk[2:] / scale, pose=Pose(np.zeros(2), 0.0))
+    if not float(wall.min_curvature_radius()[1]) > 0:
+        return None
+    return ellipse, wall
+
+
 def support_px(wall, pmap, samples=360):
     """The support function in pixels about the wall's centre: (theta (deg), h (px))."""
     theta = np.linspace(-np.pi, np.pi, samples, endpoint=False)
@@ -43,38 +85,55 @@ def support_px(wall, pmap, samples=360):
     return np.degrees(theta), h * px_per_unit(pmap)
 
 
-def _estimate_with_outline_wall(lum, wall, settings, family, order, bounces=None, outline=None,
-                          photo="photo"):
-    """estimate-source with the similarity map (the scale from ``wall``'s mean radius) and
-    the outline's own wall as the model's wall."""
+def outline_start(lum, wall, family, order, outline=None):
+    """The outline and the start wall of one photo of a wall to be fitted, in the
+    similarity map of both (``measure.similarity_map``; the scale from ``wall``'s mean
+    radius): for a Fourier family the outline traced with its lobes
+    (``photo.register.trace_outline``, ``traced_wall``), else (or where the trace holds no
+    curve) the outline's ellipse as the family's wall (``outline_wall``).
+
+    Arguments:
+        lum: (H, W) float32 linear luminance. wall: the cavity spec's wall (its size).
+        family: "ellipse" or "fourier"; order: the Fourier order. outline: an
+            ``ImageEllipse`` given by hand, or None to find it.
+
+    Returns:
+        (ImageEllipse, wall). ``RunError`` (``OutlineNotFound``) where no outline is found.
+    """
     if outline is None:
         cx, cy, A, B, _ = footprint_ellipse(wall)
         outline = find_outline(lum, cavity_aspect=B / A)
-    start = outline_wall(outline, similarity_map(outline, wall), family, order)
-    return estimate_photo(lum, start, settings, bounces, outline, photo, similarity=True,
-                          reflectivity=False)
+    if family == "fourier":
+        # the outline's lobes, which an ellipse cannot follow, are the joint fit's start
+        curve = trace_outline(lum, outline, TRACE_ORDER * order)
+        traced = None if curve is None else traced_wall(curve, float(wall.mean_radius()), order)
+        if traced is not None:
+            return traced
+    return outline, outline_wall(outline, similarity_map(outline, wall), family, order)
 
 
 def estimate_cavity_photo(lum, wall, settings, family, order, bounces=None, outline=None,
                           photo="photo"):
     """estimate-source on one photo of a wall to be fitted, for ``fit_photos``: the
-    similarity map (the scale from ``wall``'s mean radius), the outline's own wall
-    (``outline_wall``) as the model's wall, and the source fitted at the Cauchy scale
-    ``SEARCH_SCALE`` (ranked at it too) where ``fit_cavity`` searches (``needs_search``):
-    with the outline's wall the caustics are deformed everywhere, and at the fit's own
-    scale the source lands in a wrong basin with too few points on its caustics for
-    fit-cavity's rule (the photo would be dropped as "no caustic ridges found"). Such a
-    photo's problem gets
-    the fit's own scale back for the joint fit; the rule that its points lie on the fitted
-    caustics is then the joint fit's (``min_inliers``)."""
-    if not needs_search(family, order):
-        return _estimate_with_outline_wall(lum, wall, settings, family, order, bounces,
-                                           outline, photo)
-    wide = dataclasses.replace(
-        settings, robust=dataclasses.replace(settings.robust, scale=SEARCH_SCALE),
-        starts=dataclasses.replace(settings.starts,
-                                   score_scale=max(SEARCH_SCALE, settings.starts.score_scale)))
-    pf = _estimate_with_outline_wall(lum, wall, wide, family, order, bounces, outline, photo)
+    outline and start wall of ``outline_start`` (the similarity map), and where that wall
+    lacks orders the joint fit must search for (``needs_search``: the outline's ellipse
+    as an order-3+ Fourier wall) the source fitted at the Cauchy scale ``SEARCH_SCALE``
+    (ranked at it too): with such a wall the caustics are deformed everywhere, and at the
+    fit's own scale the source lands in a wrong basin with too few points on its caustics
+    for fit-cavity's rule (the photo would be dropped as "no caustic ridges found"). Such
+    a photo's problem gets the fit's own scale back for the joint fit; the rule that its
+    points lie on the fitted caustics is then the joint fit's (``min_inliers``)."""
+    outline, start = outline_start(lum, wall, family, order, outline)
+    wide = needs_search(start)
+    if wide:
+        settings = dataclasses.replace(
+            settings, robust=dataclasses.replace(settings.robust, scale=SEARCH_SCALE),
+            starts=dataclasses.replace(settings.starts, score_scale=max(
+                SEARCH_SCALE, settings.starts.score_scale)))
+    pf = estimate_photo(lum, start, settings, bounces, outline, photo, similarity=True,
+                        reflectivity=False)
+    if not wide:
+        return pf
     own = settings.robust.scale * float(pf.wall.mean_radius())
     problem = eqx.tree_at(lambda p: p.robust_scale, pf.fit.problem, jnp.asarray(own))
     return dataclasses.replace(pf, fit=dataclasses.replace(pf.fit, problem=problem))
