@@ -90,7 +90,7 @@ def test_refine_profiles_match_the_whole_image_blur():
         ref = cv2.remap(cv2.GaussianBlur(img, (0, 0), 0.7), q[..., 0].astype(np.float32),
                         q[..., 1].astype(np.float32), cv2.INTER_CUBIC,
                         borderMode=cv2.BORDER_REFLECT)
-        np.testing.assert_allclose(outline._blurred_profiles(img, q, 0.7), ref, atol=1e-6)
+        np.testing.assert_allclose(outline.blurred_profiles(img, q, 0.7), ref, atol=1e-6)
 
 
 def test_refine_is_unbiased_on_an_antialiased_disc():
@@ -278,12 +278,12 @@ def _arc_edges(ell, start, stop, n=720):
     return p[on], nrm[on]
 
 
-RIM = ImageEllipse.make((400.0, 400.0), (300.0, 290.0), 0.0)
+SEEN_RIM = ImageEllipse.make((400.0, 400.0), (300.0, 290.0), 0.0)
 
 
 @pytest.mark.parametrize("ell, arc, seen", [
     # a rim band's inner edge: the same gap all round, edges all round
-    (RIM.scaled(0.95), (0.0, 1.0), True),
+    (SEEN_RIM.scaled(0.95), (0.0, 1.0), True),
     # an oblique view's floor: the rim's curve 40 px nearer the viewer, seen on the far
     # side where it lies inside the rim, hidden where it crosses it
     (ImageEllipse.make((400.0, 440.0), (300.0, 290.0), 0.0), (0.6, 0.9), True),
@@ -296,4 +296,4 @@ RIM = ImageEllipse.make((400.0, 400.0), (300.0, 290.0), 0.0)
 ])
 def test_a_plane_candidate_must_be_seen_apart_from_the_rim(ell, arc, seen):
     pts, grad = _arc_edges(ell, *arc)
-    assert outline.seen_apart(ell, RIM, pts, grad) is seen
+    assert outline.seen_apart(ell, SEEN_RIM, pts, grad) is seen

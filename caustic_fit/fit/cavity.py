@@ -277,9 +277,10 @@ class CavityFitOptions:
             and the coverage rows' dead zone) is measured again about the fit.
         search: whether to search for a start first (True, False, or "auto": for a
             Fourier template of order 3 or more without terms above order 2, an
-            outline's ellipse, ``needs_search``): each photo's source again with the template held at the Cauchy scale
-            ``search_scale`` (fraction of R; ``search_sources``; per photo the better of
-            the two starts at the first stage's scale is kept), then the wall over a grid
+            outline's ellipse, ``needs_search``): each photo's source again with the
+            template held at the Cauchy scale ``search_scale`` (fraction of R;
+            ``search_sources``; per photo the better of the two starts at the first
+            stage's scale is kept), then the wall over a grid
             of its higher orders (``search_wall``), and the stages from the best ``tries``
             walls in turn until one ends with ``good_inliers`` of every photo's points on
             its caustics (else the try of the least cost is kept); a try that ends with

@@ -62,10 +62,10 @@ from caustic_fit.errors import OutlineNotFound
 from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.plane import circle_poses
 
-__all__ = ["NO_OUTLINE", "SECTORS", "WORK_PX", "batch_coverage", "bright_arc", "choose_plane",
-           "edge_points", "ellipse_params", "find_outline", "find_outlines", "inner_band_edge",
-           "normal_edges",
-           "ransac_candidates", "refine", "seam_below_rim", "seen_all_round", "seen_apart"]
+__all__ = ["NO_OUTLINE", "SECTORS", "WORK_PX", "batch_coverage", "blurred_profiles", "bright_arc",
+           "choose_plane", "edge_points", "ellipse_params", "find_outline", "find_outlines",
+           "inner_band_edge", "normal_edges", "ransac_candidates", "refine", "seam_below_rim",
+           "seen_all_round", "seen_apart"]
 
 WORK_PX = 800  # the longest side of the copy the RANSAC search runs on
 SECTORS = 72
@@ -388,7 +388,7 @@ def choose_plane(cands, cavity_aspect=1.0, edges=None):
     return pick, rim
 
 
-def _blurred_profiles(lum, q, sigma, block_px=48.0):
+def blurred_profiles(lum, q, sigma, block_px=48.0):
     """Cubic samples of ``lum`` blurred by a Gaussian of ``sigma`` px at points q.
 
     The same values as blurring the whole image (OpenCV's default border) and sampling it
@@ -456,7 +456,7 @@ def inner_band_edge(lum, rim, smallest=0.85, largest=0.985, n=360):
     a = rim.axes[0]
     scales = np.arange(smallest, largest, 0.5 / a)
     ring = np.stack([rim.scaled(k).points(n)[0] for k in scales], 1)
-    change = np.abs(np.diff(_blurred_profiles(lum, ring, 1.0), axis=1))  # (n, T - 1)
+    change = np.abs(np.diff(blurred_profiles(lum, ring, 1.0), axis=1))  # (n, T - 1)
     score = np.median(change, axis=0)
     best = int(np.argmax(score))
     if score[best] < 4 * np.median(score):
@@ -486,7 +486,7 @@ def bright_arc(lum, ell, n=360, ratio=1.2):
     h = max(4.0, 0.04 * ell.axes[0])
     p, nrm = ell.points(n)
     t = np.concatenate([[-h], np.arange(-1.5, 1.51, 0.25), [h]])
-    prof = np.median(_blurred_profiles(np.asarray(lum, np.float32),
+    prof = np.median(blurred_profiles(np.asarray(lum, np.float32),
                                        p[:, None, :] + t[None, :, None] * nrm[:, None, :], 1.0), 0)
     return bool(prof[1:-1].max() > ratio * max(prof[0], prof[-1]))
 
@@ -572,7 +572,7 @@ def normal_edges(lum, p, nrm, half, seam=False, polarity=0):
     # A 1 px blur: on a dim floor edge (interior-04's far side, 0.02 of full scale) the
     # steepest point of a 0.7 px blur wandered with the noise (centre 0.30 px off against
     # 0.09 px; bench_outline); a blurred step's steepest point stays where it was.
-    prof = _blurred_profiles(np.asarray(lum, np.float32), q, 1.0)
+    prof = blurred_profiles(np.asarray(lum, np.float32), q, 1.0)
     if seam:
         w = int(round(2.0 / step))
         pad = np.pad(prof, ((0, 0), (w, w)), mode="edge")

@@ -1,5 +1,5 @@
 """The known wall curve laid onto a top-down photo's edges: the map of a wall that is no
-ellipse.
+ellipse; and the outline traced with a free shape, for a wall to be fitted.
 
 An ellipse fitted to the outline of a lobed (Fourier) wall cannot follow the lobes: one
 of its axes comes out a few percent off, which ``plane.plane_map`` turns into a stretch
@@ -26,9 +26,16 @@ the outline's edges:
 3. The best-held curve fixes the turn and the centre; at them the sizes are scanned and
    refined again, and the innermost held curve is the floor's edge.
 
+Where the wall's shape is what is to be found (fit-cavity of a lobed wall) there is no
+curve to lay: ``trace_outline`` fits the outline's radius about the ellipse's centre as a
+Fourier series to the edges along its normals instead, and ``pipeline.cavity.traced_wall``
+turns the curve into a Fourier wall (its support function's orders) for the joint fit's
+start.
+
 Failure: ``register_wall`` returns None when no placement of the curve has an edge along
 it above 3 times the gradient's noise (its robust sigma over the image), or when no
-curve is held (the caller refuses the photo).
+curve is held (the caller refuses the photo); ``trace_outline`` returns None when fewer
+than half its normals hold an edge.
 """
 
 import dataclasses
@@ -38,7 +45,7 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
-from caustic_fit.photo.outline import _blurred_profiles, normal_edges
+from caustic_fit.photo.outline import blurred_profiles, normal_edges
 from caustic_fit.photo.plane import PlaneMap, footprint_ellipse
 
 __all__ = ["Registration", "register_wall", "trace_outline"]
@@ -346,7 +353,7 @@ def trace_outline(lum, ellipse, order, n=_NORMALS, halves=_TRACE_HALVES):
             # the wide search, has the opposite one
             near, held = normal_edges(lum, p, nrm, 3.0)
             q = near[held, None, :] + np.array([-2.0, 2.0])[None, :, None] * nrm[held, None, :]
-            across = np.diff(_blurred_profiles(lum, q, 1.0), axis=1)[:, 0]
+            across = np.diff(blurred_profiles(lum, q, 1.0), axis=1)[:, 0]
             polarity = 1 if np.median(across) > 0 else -1
         pts, found = normal_edges(lum, p, nrm, half * size, polarity=polarity)
         if found.mean() < _HELD:
