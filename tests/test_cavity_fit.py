@@ -149,3 +149,39 @@ def test_fit_cavity_command_recovers_an_ellipse_from_two_renders(tmp_path, capsy
     true_h = np.asarray(truth.support(theta)) * float(scene.camera.scale)
     R_px = float(truth.mean_radius()) * float(scene.camera.scale)
     assert np.max(np.abs(np.asarray(doc["support_px"]["h"]) - true_h)) < 2e-3 * R_px
+
+
+@pytest.mark.slow  # about five minutes on 2 cores: two renders, two source fits, the joint fit
+def test_fit_cavity_command_recovers_a_fourier_wall_from_two_renders(tmp_path, capsys):
+    """``caustic-fit fit-cavity`` end to end on the two renders of an order-4 Fourier wall
+    in model/scenes/cavity/ (deformations of about 1% of R; the lamp in two places), given
+    a circle of the wall's mean radius and the family: the support function in pixels
+    (about the fitted centre) within issue 15's RMS bound of 0.01% of R of the true wall's
+    (8 px/mm), the traced outlines' start (bench_fit_cavity: 0.02% of R) taken further by
+    the caustics. With the outlines' ellipses as the start this failed (session 16)."""
+    import json
+
+    from caustic_fit import render
+    from caustic_fit.cli import main
+
+    photos = []
+    for name in ("fourier-1", "fourier-2"):
+        scene = render.load_scene(render.scene_path(f"cavity/{name}"))
+        photos.append(tmp_path / f"{name}.png")
+        render.write_image(photos[-1], render.render(scene).image, scene)
+    truth = scene.wall
+    out = tmp_path / "wall.json"
+    code = main(["fit-cavity", *map(str, photos),
+                 "--cavity", f"circle:radius={float(truth.mean_radius())}",
+                 "--family", "fourier:order=4", "--json", str(out)])
+    capsys.readouterr()
+    assert code == 0
+    doc = json.loads(out.read_text())
+    assert doc["fit"]["converged"] and doc["fit"]["photos"] == 2
+    theta = np.radians(doc["support_px"]["theta_deg"])
+    n = np.stack([np.cos(theta), np.sin(theta)], -1)
+    scale = float(scene.camera.scale)
+    true_h = (np.asarray(truth.support(theta)) - n @ np.asarray(truth.pose.center)) * scale
+    R_px = float(truth.mean_radius()) * scale
+    rms = np.sqrt(np.mean((np.asarray(doc["support_px"]["h"]) - true_h) ** 2))
+    assert rms < 1e-4 * R_px
