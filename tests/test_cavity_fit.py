@@ -115,6 +115,22 @@ def test_fit_cavity_recovers_a_fourier_wall_from_two_sources():
     assert np.all(res.shape_sigma > 0) and np.all(np.isfinite(res.shape_sigma))
 
 
+def test_fit_cavity_searches_when_a_start_with_lobes_ends_short():
+    """A start that has its higher orders (as a traced outline's has) but the wrong ones:
+    the acceptance's wall with its order-3 and order-4 lobes turned over. From it the
+    stages alone end in a wrong basin (scratch run: 35% of photo 2's points on the
+    caustics, 2% of R off); by default the search then runs from its order-2 part and
+    must reach the acceptance's 0.1% of R, in more than one try."""
+    truth = cf.Fourier(40.0, [0.3, 0.25, -0.2], [-0.2, 0.2, 0.3])
+    start = cf.Fourier(40.0, [0.3, -0.25, 0.2], [-0.2, -0.2, -0.3])
+    problems, sources = _photos(truth, start, [(14.0, -6.0), (-10.0, 12.0)], (1.0, 0.995))
+    res = fit_cavity(problems, start, sources)
+    assert res.converged, res.message
+    assert res.tries >= 2
+    assert support_error(res.wall, truth) < 1e-3
+    assert np.all(res.inliers > 0.95)
+
+
 @pytest.mark.slow  # about two minutes on 2 cores: two renders, two source fits, the joint fit
 def test_fit_cavity_command_recovers_an_ellipse_from_two_renders(tmp_path, capsys):
     """``caustic-fit fit-cavity`` end to end on the two renders of model/scenes/cavity/

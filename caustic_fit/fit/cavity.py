@@ -206,6 +206,14 @@ def needs_search(wall):
             and not np.any(np.asarray(wall.c[1:])) and not np.any(np.asarray(wall.s[1:])))
 
 
+def _order_two(wall):
+    """A Fourier wall with its terms above order 2 set to zero (other walls as they are)."""
+    if not isinstance(wall, Fourier):
+        return wall
+    keep = jnp.zeros_like(wall.c).at[0].set(1.0)
+    return Fourier(wall.r0, wall.c * keep, wall.s * keep, pose=wall.pose)
+
+
 def _ring(radius, amplitudes, phases):
     a = np.arange(phases) * 2 * np.pi / phases
     return [(0.0, 0.0)] + [(f * radius * np.cos(t), f * radius * np.sin(t))
@@ -285,7 +293,9 @@ class CavityFitOptions:
             walls in turn until one ends with ``good_inliers`` of every photo's points on
             its caustics (else the try of the least cost is kept); a try that ends with
             some photo short of that gets that photo's source searched again with the
-            fitted wall, and runs once more.
+            fitted wall, and runs once more. With "auto", a Fourier template that has
+            its higher orders (a traced outline's) is fitted from as it is, and where its
+            stages end short of ``good_inliers`` the search runs from its order-2 part.
         template_search: whether the search starts by searching each photo's source with
             the template (False where the sources come from such a search already, as
             ``estimate_photo``'s do).
@@ -409,6 +419,17 @@ def fit_cavity(photos: list[FitProblem], template: Ellipse | Fourier, sources: l
     starts = _search_starts(y0, joint, first, o) if search else [y0]
     seconds = {"search": lap()}
     best, steps, tried = _run_tries(starts, joint, first, noise, radius, search, o)
+    if (o.search == "auto" and not search and best["inliers"].min() < o.good_inliers
+            and needs_search(_order_two(template))):
+        # A start with its higher orders (a traced outline's) whose stages end short: the
+        # search from its order-2 part, as from an outline's ellipse, each photo's source
+        # searched too (the given ones were fitted with the start's lobes).
+        flat = CavityParams(shape_of(_order_two(template)), y0.sources)
+        more = _search_starts(flat, joint, first, dataclasses.replace(o, template_search=True))
+        other, n, t = _run_tries(more, joint, first, noise, radius, True, o)
+        steps, tried = steps + n, tried + t
+        if other["judged"] < best["judged"]:
+            best = other
     seconds["tries"] = lap()
     result = _result(best, stacked, template, len(photos), steps, tried, o)
     seconds["sigmas"] = lap()
