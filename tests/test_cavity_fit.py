@@ -115,6 +115,7 @@ def test_fit_cavity_recovers_a_fourier_wall_from_two_sources():
     assert np.all(res.shape_sigma > 0) and np.all(np.isfinite(res.shape_sigma))
 
 
+@pytest.mark.slow  # 531 s in the default suite beside the other worker (125 s warm alone)
 def test_fit_cavity_searches_when_a_start_with_lobes_ends_short():
     """A start that has its higher orders (as a traced outline's has) but the wrong ones:
     the acceptance's wall with its order-3 and order-4 lobes turned over. From it the
