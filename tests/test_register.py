@@ -163,3 +163,16 @@ def test_trace_outline_follows_the_lobes(lobed):
     # the traced frame is turned with the picture: compare the curves, not the points
     gap = np.min(np.linalg.norm(got[:, None] - true[None], axis=2), axis=1)
     assert gap.max() < 0.5
+
+
+@pytest.mark.parametrize("kind", ["flat", "noise"])
+def test_trace_outline_holds_no_curve_without_an_edge(kind):
+    """A flat image and pure noise have no outline: the trace returns None (fit-cavity then
+    starts from the ellipse), with no warning on the way."""
+    import warnings
+
+    rng = np.random.default_rng(0)
+    lum = (np.zeros((200, 200)) if kind == "flat" else rng.random((200, 200))).astype(np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert trace_outline(lum, ImageEllipse.make((100.0, 100.0), (60.0, 50.0), 0.0), 8) is None

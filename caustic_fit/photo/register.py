@@ -352,6 +352,8 @@ def trace_outline(lum, ellipse, order, n=_NORMALS, halves=_TRACE_HALVES):
             # the outline's polarity, held from then on: a rim band's other edge, within
             # the wide search, has the opposite one
             near, held = normal_edges(lum, p, nrm, 3.0)
+            if held.mean() < _HELD:
+                return None
             q = near[held, None, :] + np.array([-2.0, 2.0])[None, :, None] * nrm[held, None, :]
             across = np.diff(blurred_profiles(lum, q, 1.0), axis=1)[:, 0]
             polarity = 1 if np.median(across) > 0 else -1
