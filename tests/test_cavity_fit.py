@@ -115,6 +115,56 @@ def test_fit_cavity_recovers_a_fourier_wall_from_two_sources():
     assert np.all(res.shape_sigma > 0) and np.all(np.isfinite(res.shape_sigma))
 
 
+def test_a_start_whose_order_two_part_is_not_convex_is_not_searched_from():
+    """A strongly elongated wall held convex by its order-4 term: without it, no convex
+    wall; the fallback's test (needs_search of the order-2 part) says no search instead
+    of raising."""
+    from caustic_fit.fit import cavity
+
+    wall = cf.Fourier(1.0, [0.4, 0.0, -0.03], [0.0, 0.0, 0.0])
+    assert cavity._order_two(wall) is None
+    assert not cavity.needs_search(cavity._order_two(wall))
+
+
+def test_a_photo_fitted_wide_hands_its_own_cauchy_scale_to_the_joint_fit(monkeypatch):
+    """estimate_cavity_photo fits a photo whose start lacks orders above 2 at the search's
+    Cauchy scale, and must hand the joint fit the fit's own (settings' scale times R): a
+    review found the search's handed on, ten times too wide."""
+    import dataclasses as dc
+
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from caustic_fit.pipeline import cavity as pc
+    from caustic_fit.pipeline import load_settings
+
+    class Problem(eqx.Module):
+        robust_scale: jnp.ndarray
+
+    @dc.dataclass
+    class Fit:
+        problem: Problem
+
+    @dc.dataclass
+    class Photo:
+        fit: Fit
+        wall: object
+
+    settings = load_settings("fit-cavity")
+    wall = cf.Fourier(40.0, [0.3, 0.0, 0.0], [-0.2, 0.0, 0.0])
+    used = []
+
+    def estimate(lum, start, st, *args, **kwargs):
+        used.append(st.robust.scale)
+        return Photo(Fit(Problem(jnp.asarray(st.robust.scale * 40.0))), start)
+
+    monkeypatch.setattr(pc, "outline_start", lambda *a, **k: (None, wall))
+    monkeypatch.setattr(pc, "estimate_photo", estimate)
+    out = pc.estimate_cavity_photo(None, wall, settings, "fourier", 4)
+    assert used == [pc.SEARCH_SCALE]
+    assert float(out.fit.problem.robust_scale) == pytest.approx(settings.robust.scale * 40.0)
+
+
 @pytest.mark.slow  # 531 s in the default suite beside the other worker (125 s warm alone)
 def test_fit_cavity_searches_when_a_start_with_lobes_ends_short():
     """A start that has its higher orders (as a traced outline's has) but the wrong ones:

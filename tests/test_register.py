@@ -123,13 +123,17 @@ def _turned(wall, turn):
     return z.real, z.imag
 
 
-def test_traced_wall_of_an_exact_curve():
+@pytest.mark.parametrize("c, s", [([0.3, 0.6, -0.3], [-0.2, 0.8, 0.72]),
+                                  ([8.0, 0.3, -0.2], [0.0, 0.4, 0.2])])
+def test_traced_wall_of_an_exact_curve(c, s):
     """A lobed wall's curve under a known similarity (7 px/mm, v down): the wall and the
     map back within 1e-4 mm and 1e-3 px (the support taken as the largest projection of
-    4096 curve points, short of the true by R (pi / 4096)^2 / 2 = 1e-5 mm)."""
+    4096 curve points, short of the true by R (pi / 4096)^2 / 2 = 1e-5 mm), a wall 20%
+    out of round too (the anchor's perimeter then matters: a first-order inversion of
+    Ramanujan's formula was 2e-4 off in scale)."""
     from caustic_fit.optics.wall import Fourier
 
-    wall = Fourier(40.0, np.array([0.3, 0.6, -0.3]), np.array([-0.2, 0.8, 0.72]))
+    wall = Fourier(40.0, np.array(c), np.array(s))
     theta = np.linspace(-np.pi, np.pi, 4096, endpoint=False)
     xy = np.asarray(wall.point(theta))
     curve = np.array([310.0, 295.0]) + 7.0 * xy * np.array([1.0, -1.0])
@@ -176,3 +180,32 @@ def test_trace_outline_holds_no_curve_without_an_edge(kind):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert trace_outline(lum, ImageEllipse.make((100.0, 100.0), (60.0, 50.0), 0.0), 8) is None
+
+
+def test_traced_wall_of_a_curve_its_series_cannot_keep_convex_is_none():
+    """A rounded square (half-side 150 px, corners of 20 px): its support cut at order 4
+    rings below rho = 0 at the corners; ``traced_wall`` returns None (fit-cavity then
+    starts from the ellipse) instead of raising, and order 2 still gives a wall."""
+    t = np.linspace(0, 2 * np.pi, 2000, endpoint=False)
+    corners = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * 130.0
+    # each corner's quarter arc of radius 20 px: their convex hull is the rounded square
+    pts = np.concatenate([k + 20.0 * np.stack([np.cos(t), np.sin(t)], 1)[
+        (t >= i * np.pi / 2) & (t < (i + 1) * np.pi / 2)] for i, k in enumerate(corners)])
+    curve = pts + np.array([300.0, 300.0])
+    assert traced_wall(curve, 40.0, 4) is None
+    assert traced_wall(curve, 40.0, 2) is not None
+
+
+@pytest.mark.parametrize("off_px", [4.0, 9.0])
+def test_trace_outline_from_a_start_some_px_off(off_px):
+    """A disc (radius 220 px, brighter inside, 1% noise) traced from a circle ``off_px``
+    too large: within 0.1 px of the disc's edge (the edge of an antialiased disc found to
+    0.03-0.05 px in the review's runs), whatever the offset inside the widest search."""
+    size, r, c = 560, 220.0, np.array([281.3, 278.6])
+    v, u = np.mgrid[0:size, 0:size].astype(float)
+    img = 0.1 + 0.5 * np.clip(r - np.hypot(u - c[0], v - c[1]) + 0.5, 0, 1)
+    img += np.random.default_rng(1).normal(0, 0.01, img.shape)
+    start = ImageEllipse.make(tuple(c), (r + off_px, r + off_px), 0.0)
+    curve = trace_outline(img.astype(np.float32), start, 8)
+    assert curve is not None
+    assert np.abs(np.hypot(*(curve - c).T) - r).max() < 0.1

@@ -207,11 +207,15 @@ def needs_search(wall):
 
 
 def _order_two(wall):
-    """A Fourier wall with its terms above order 2 set to zero (other walls as they are)."""
+    """A Fourier wall with its terms above order 2 set to zero (other walls as they are);
+    None where that wall is not convex (a strongly elongated one held convex by them)."""
     if not isinstance(wall, Fourier):
         return wall
     keep = jnp.zeros_like(wall.c).at[0].set(1.0)
-    return Fourier(wall.r0, wall.c * keep, wall.s * keep, pose=wall.pose)
+    try:
+        return Fourier(wall.r0, wall.c * keep, wall.s * keep, pose=wall.pose)
+    except ValueError:
+        return None
 
 
 def _ring(radius, amplitudes, phases):

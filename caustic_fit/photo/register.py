@@ -300,6 +300,24 @@ def register_wall(lum, wall, ellipse):
 # this many robust sigmas of a fit left out of the next.
 _TRACE_HALVES = (0.05, 0.03, 0.015, 0.012, 0.012)
 _TRACE_SIGMAS = 3.0
+_PROBE_PX = 3.0  # the nearest search for the start's polarity (``_start_polarity``)
+
+
+def _start_polarity(lum, p, nrm, probes):
+    """The outline's polarity at the start curve (p, nrm): +1 brighter outside, -1 darker,
+    0 none. Along the normals the strongest edge within each half-length of ``probes`` in
+    turn, until two thirds of the normals that hold one agree on its sign: the nearest
+    first, for a rim band's other edge, within a wide search, has the opposite sign; a
+    wider one where the start is farther off than the nearest (noise then has no sign)."""
+    for probe in probes:
+        near, held = normal_edges(lum, p, nrm, probe)
+        if held.mean() < _HELD:
+            continue
+        q = near[held, None, :] + np.array([-2.0, 2.0])[None, :, None] * nrm[held, None, :]
+        brighter = np.mean(np.diff(blurred_profiles(lum, q, 1.0), axis=1)[:, 0] > 0)
+        if max(brighter, 1 - brighter) >= 2 / 3:
+            return 1 if brighter > 0.5 else -1
+    return 0
 
 
 def _radius_basis(phi, order):
@@ -319,7 +337,7 @@ def trace_outline(lum, ellipse, order, n=_NORMALS, halves=_TRACE_HALVES):
     of ``halves`` (fractions of the mean radius, wide to narrow; ``outline.normal_edges``),
     and the radius's series fitted to the edges by least squares, the edges beyond 3
     robust sigmas of the fit left out, three times per half-length. The edges keep the
-    polarity the outline has at the start (brighter inside or outside, by the median).
+    polarity the outline has at the start (``_start_polarity``).
 
     Arguments:
         lum: (H, W) float32 linear luminance. ellipse: the outline's ``ImageEllipse``
@@ -349,14 +367,9 @@ def trace_outline(lum, ellipse, order, n=_NORMALS, halves=_TRACE_HALVES):
         nrm = np.stack([tangent[:, 1], -tangent[:, 0]], 1)
         nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
         if polarity == 0:
-            # the outline's polarity, held from then on: a rim band's other edge, within
-            # the wide search, has the opposite one
-            near, held = normal_edges(lum, p, nrm, 3.0)
-            if held.mean() < _HELD:
+            polarity = _start_polarity(lum, p, nrm, (_PROBE_PX, half * size))
+            if polarity == 0:
                 return None
-            q = near[held, None, :] + np.array([-2.0, 2.0])[None, :, None] * nrm[held, None, :]
-            across = np.diff(blurred_profiles(lum, q, 1.0), axis=1)[:, 0]
-            polarity = 1 if np.median(across) > 0 else -1
         pts, found = normal_edges(lum, p, nrm, half * size, polarity=polarity)
         if found.mean() < _HELD:
             return None

@@ -67,12 +67,15 @@ def traced_wall(curve, radius, order, samples=360):
     mean_px = ck[0] / 2
     centre = q0 + np.array([ck[1], sk[1]])
     d, psi = math.hypot(ck[2], sk[2]), math.atan2(sk[2], ck[2]) / 2
-    e = (d / mean_px) ** 2  # the ellipse's axes about a mean that makes its perimeter's
-    m = mean_px / (1 + 3 * e / (10 + math.sqrt(4 - 3 * e)))  # (Ramanujan) the curve's
+    m = mean_px  # the axes m +- d about a mean m whose perimeter (Ramanujan's, as
+    for _ in range(8):  # similarity_map takes it) is the curve's: a fixed point
+        e = (d / m) ** 2
+        m = mean_px / (1 + 3 * e / (10 + math.sqrt(4 - 3 * e)))
     ellipse = ImageEllipse.make((centre[0], -centre[1]), (m + d, m - d), -math.degrees(psi))
     scale = mean_px / radius
-    wall = Fourier(radius, ck[2:] / scale, sk[2:] / scale, pose=Pose(np.zeros(2), 0.0))
-    if not float(wall.min_curvature_radius()[1]) > 0:
+    try:  # the series cut at ``order`` may ring below rho = 0 (a rounded square's corners)
+        wall = Fourier(radius, ck[2:] / scale, sk[2:] / scale, pose=Pose(np.zeros(2), 0.0))
+    except ValueError:
         return None
     return ellipse, wall
 
@@ -124,16 +127,15 @@ def estimate_cavity_photo(lum, wall, settings, family, order, bounces=None, outl
     a photo's problem gets the fit's own scale back for the joint fit; the rule that its
     points lie on the fitted caustics is then the joint fit's (``min_inliers``)."""
     outline, start = outline_start(lum, wall, family, order, outline)
-    wide = needs_search(start)
-    if wide:
-        settings = dataclasses.replace(
-            settings, robust=dataclasses.replace(settings.robust, scale=SEARCH_SCALE),
-            starts=dataclasses.replace(settings.starts, score_scale=max(
-                SEARCH_SCALE, settings.starts.score_scale)))
-    pf = estimate_photo(lum, start, settings, bounces, outline, photo, similarity=True,
+    if not needs_search(start):
+        return estimate_photo(lum, start, settings, bounces, outline, photo, similarity=True,
+                              reflectivity=False)
+    wide = dataclasses.replace(
+        settings, robust=dataclasses.replace(settings.robust, scale=SEARCH_SCALE),
+        starts=dataclasses.replace(settings.starts,
+                                   score_scale=max(SEARCH_SCALE, settings.starts.score_scale)))
+    pf = estimate_photo(lum, start, wide, bounces, outline, photo, similarity=True,
                         reflectivity=False)
-    if not wide:
-        return pf
     own = settings.robust.scale * float(pf.wall.mean_radius())
     problem = eqx.tree_at(lambda p: p.robust_scale, pf.fit.problem, jnp.asarray(own))
     return dataclasses.replace(pf, fit=dataclasses.replace(pf.fit, problem=problem))
