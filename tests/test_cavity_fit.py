@@ -182,6 +182,31 @@ def test_fit_cavity_searches_when_a_start_with_lobes_ends_short():
     assert np.all(res.inliers > 0.95)
 
 
+def _fit_cavity_command(tmp_path, capsys, scenes, family):
+    """``caustic-fit fit-cavity`` on the renders of model/scenes/cavity/{scenes}-1 and -2,
+    given a circle of the wall's mean radius: its JSON document (asserted converged over
+    both photos) and the last scene."""
+    import json
+
+    from caustic_fit import render
+    from caustic_fit.cli import main
+
+    photos = []
+    for name in (f"{scenes}-1", f"{scenes}-2"):
+        scene = render.load_scene(render.scene_path(f"cavity/{name}"))
+        photos.append(tmp_path / f"{name}.png")
+        render.write_image(photos[-1], render.render(scene).image, scene)
+    out = tmp_path / "wall.json"
+    code = main(["fit-cavity", *map(str, photos),
+                 "--cavity", f"circle:radius={float(scene.wall.mean_radius())}",
+                 "--family", family, "--json", str(out)])
+    capsys.readouterr()
+    assert code == 0
+    doc = json.loads(out.read_text())
+    assert doc["fit"]["converged"] and doc["fit"]["photos"] == 2
+    return doc, scene
+
+
 @pytest.mark.slow  # about two minutes on 2 cores: two renders, two source fits, the joint fit
 def test_fit_cavity_command_recovers_an_ellipse_from_two_renders(tmp_path, capsys):
     """``caustic-fit fit-cavity`` end to end on the two renders of model/scenes/cavity/
@@ -189,25 +214,8 @@ def test_fit_cavity_command_recovers_an_ellipse_from_two_renders(tmp_path, capsy
     ellipse's mean radius (the size) and the family: the axes within the acceptance's
     0.2% of the scene files' values, the angle within 0.1 deg, and the JSON's support
     function in pixels agreeing with the true ellipse's (8 px/mm) within 0.2% of R."""
-    import json
-
-    from caustic_fit import render
-    from caustic_fit.cli import main
-
-    photos = []
-    for name in ("ellipse-1", "ellipse-2"):
-        scene = render.load_scene(render.scene_path(f"cavity/{name}"))
-        photos.append(tmp_path / f"{name}.png")
-        render.write_image(photos[-1], render.render(scene).image, scene)
+    doc, scene = _fit_cavity_command(tmp_path, capsys, "ellipse", "ellipse")
     truth = scene.wall
-    out = tmp_path / "wall.json"
-    code = main(["fit-cavity", *map(str, photos),
-                 "--cavity", f"circle:radius={float(truth.mean_radius())}",
-                 "--family", "ellipse", "--json", str(out)])
-    capsys.readouterr()
-    assert code == 0
-    doc = json.loads(out.read_text())
-    assert doc["fit"]["converged"] and doc["fit"]["photos"] == 2
     wall = doc["cavity"]
     assert abs(wall["a"] / float(truth.a) - 1) < 2e-3
     assert abs(wall["b"] / float(truth.b) - 1) < 2e-3
@@ -226,25 +234,8 @@ def test_fit_cavity_command_recovers_a_fourier_wall_from_two_renders(tmp_path, c
     (about the fitted centre) within issue 15's RMS bound of 0.01% of R of the true wall's
     (8 px/mm), the traced outlines' start (bench_fit_cavity: 0.02% of R) taken further by
     the caustics. With the outlines' ellipses as the start this failed (session 16)."""
-    import json
-
-    from caustic_fit import render
-    from caustic_fit.cli import main
-
-    photos = []
-    for name in ("fourier-1", "fourier-2"):
-        scene = render.load_scene(render.scene_path(f"cavity/{name}"))
-        photos.append(tmp_path / f"{name}.png")
-        render.write_image(photos[-1], render.render(scene).image, scene)
+    doc, scene = _fit_cavity_command(tmp_path, capsys, "fourier", "fourier:order=4")
     truth = scene.wall
-    out = tmp_path / "wall.json"
-    code = main(["fit-cavity", *map(str, photos),
-                 "--cavity", f"circle:radius={float(truth.mean_radius())}",
-                 "--family", "fourier:order=4", "--json", str(out)])
-    capsys.readouterr()
-    assert code == 0
-    doc = json.loads(out.read_text())
-    assert doc["fit"]["converged"] and doc["fit"]["photos"] == 2
     theta = np.radians(doc["support_px"]["theta_deg"])
     n = np.stack([np.cos(theta), np.sin(theta)], -1)
     scale = float(scene.camera.scale)
