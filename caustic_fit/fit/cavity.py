@@ -423,12 +423,13 @@ def fit_cavity(photos: list[FitProblem], template: Ellipse | Fourier, sources: l
     starts = _search_starts(y0, joint, first, o) if search else [y0]
     seconds = {"search": lap()}
     best, steps, tried = _run_tries(starts, joint, first, noise, radius, search, o)
+    flat = _order_two(template)
     if (o.search == "auto" and not search and best["inliers"].min() < o.good_inliers
-            and needs_search(_order_two(template))):
+            and needs_search(flat)):
         # A start with its higher orders (a traced outline's) whose stages end short: the
         # search from its order-2 part, as from an outline's ellipse, each photo's source
         # searched too (the given ones were fitted with the start's lobes).
-        flat = CavityParams(shape_of(_order_two(template)), y0.sources)
+        flat = CavityParams(shape_of(flat), y0.sources)
         more = _search_starts(flat, joint, first, dataclasses.replace(o, template_search=True))
         other, n, t = _run_tries(more, joint, first, noise, radius, True, o)
         steps, tried = steps + n, tried + t

@@ -226,7 +226,8 @@ def ellipse_params(ells):
         for e in ells])]
 
 
-def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_coverage=0.25):
+def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_coverage=0.25,
+                      edges=None):
     """Sequential RANSAC ellipses of a (reduced) image's edges (module docstring, step 2).
 
     Arguments:
@@ -236,6 +237,7 @@ def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_cove
         tol: inlier distance, px (Sampson); the search scores at 2 tol.
         rounds: at most this many candidates.
         min_coverage: stop when the round's best ellipse covers less of its sectors.
+        edges: ``edge_points(lum)`` where the caller has them already, else None.
 
     Returns:
         list of (``ImageEllipse`` in pixels of ``lum``, coverage in [0, 1]), one per round
@@ -244,7 +246,7 @@ def ransac_candidates(lum, rng=None, iterations=600, tol=1.0, rounds=5, min_cove
         coverage falls below ``min_coverage``: nothing is raised.
     """
     rng = np.random.default_rng(0) if rng is None else rng
-    pts, grad, lab = edge_points(lum)
+    pts, grad, lab = edge_points(lum) if edges is None else edges
     H, W = lum.shape
     out = []
     for _ in range(rounds):
@@ -665,8 +667,9 @@ def find_outlines(lum, cavity_aspect=1.0, rng=None, rounds=8):
     H, W = lum.shape
     f = min(1.0, WORK_PX / max(H, W))
     small = cv2.resize(lum, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1 else lum
-    cands = ransac_candidates(small, rng=rng, rounds=rounds)
-    pick, rim = choose_plane(cands, cavity_aspect, edge_points(small)[:2])
+    edges = edge_points(small)
+    cands = ransac_candidates(small, rng=rng, rounds=rounds, edges=edges)
+    pick, rim = choose_plane(cands, cavity_aspect, edges[:2])
     # a caustic's bright arc may pass for the plane's outline in an oblique view; the
     # inner edge of a narrow bright rim band looks the same to ``bright_arc``
     suspect = pick is not None and pick is not rim and not _band_edges(rim, pick)

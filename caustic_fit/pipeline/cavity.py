@@ -15,7 +15,7 @@ from caustic_fit.photo.outline import find_outline
 from caustic_fit.photo.plane import footprint_ellipse
 from caustic_fit.photo.register import trace_outline
 from caustic_fit.pipeline.estimate import estimate_photo, finite_or_null
-from caustic_fit.pipeline.measure import px_per_unit, similarity_map
+from caustic_fit.pipeline.measure import ellipse_mean_radius, px_per_unit, similarity_map
 from caustic_fit.specs import wall_to_dict
 
 __all__ = ["TRACE_ORDER", "cavity_doc", "estimate_cavity_photo", "fit_photos", "outline_start",
@@ -67,10 +67,9 @@ def traced_wall(curve, radius, order, samples=360):
     mean_px = ck[0] / 2
     centre = q0 + np.array([ck[1], sk[1]])
     d, psi = math.hypot(ck[2], sk[2]), math.atan2(sk[2], ck[2]) / 2
-    m = mean_px  # the axes m +- d about a mean m whose perimeter (Ramanujan's, as
-    for _ in range(8):  # similarity_map takes it) is the curve's: a fixed point
-        e = (d / m) ** 2
-        m = mean_px / (1 + 3 * e / (10 + math.sqrt(4 - 3 * e)))
+    m = mean_px  # the axes m +- d about a mean m whose perimeter (as similarity_map
+    for _ in range(8):  # takes it) is the curve's: a fixed point
+        m *= mean_px / ellipse_mean_radius(m + d, m - d)
     ellipse = ImageEllipse.make((centre[0], -centre[1]), (m + d, m - d), -math.degrees(psi))
     scale = mean_px / radius
     try:  # the series cut at ``order`` may ring below rho = 0 (a rounded square's corners)

@@ -35,6 +35,7 @@ from caustic_fit.pipeline.settings import Settings
 
 __all__ = ["OUTLINE_HARMONIC_PX", "Measurement", "measure", "on_visible_floor",
            "outline_turn_sigma", "photo_ridges", "px_per_unit", "similarity_map",
+           "ellipse_mean_radius",
            "visible_disc"]
 
 
@@ -47,6 +48,13 @@ def px_per_unit(pmap: PlaneMap) -> float:
     return math.sqrt(abs(np.linalg.det(J)))
 
 
+def ellipse_mean_radius(a, b):
+    """An ellipse's perimeter over 2 pi (Ramanujan's second approximation), for semi-axes
+    a, b."""
+    h = ((a - b) / (a + b)) ** 2
+    return (a + b) / 2 * (1 + 3 * h / (10 + math.sqrt(4 - 3 * h)))
+
+
 def similarity_map(ellipse: ImageEllipse, wall: AbstractWall) -> PlaneMap:
     """The top-down map with no stretch: the wall's centre onto the outline's, x along +u,
     y along -v, one scale (the outline's mean radius over the wall's).
@@ -54,10 +62,7 @@ def similarity_map(ellipse: ImageEllipse, wall: AbstractWall) -> PlaneMap:
     The affine map of ``plane.plane_map`` would absorb a wall's own ellipticity into
     the map; fitting the wall's shape needs the undistorted one.
     """
-    a, b = ellipse.axes
-    h = ((a - b) / (a + b)) ** 2
-    mean_px = (a + b) / 2 * (1 + 3 * h / (10 + math.sqrt(4 - 3 * h)))  # Ramanujan
-    s = mean_px / float(wall.mean_radius())
+    s = ellipse_mean_radius(*ellipse.axes) / float(wall.mean_radius())
     c = np.asarray(wall.pose.center, float)
     H = np.array([[s, 0.0, ellipse.center[0] - s * c[0]],
                   [0.0, -s, ellipse.center[1] + s * c[1]], [0.0, 0.0, 1.0]])
