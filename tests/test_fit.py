@@ -172,3 +172,29 @@ def test_a_lamp_on_the_wall_is_refused(q, sq, refused):
         # a fit that had the window is not told to try it
         ok, message = fit.source._light_verdict(light(q, 0.7), light(sq, 0.002), True)
         assert "on the wall" in message and "light-3d" not in message
+
+
+@pytest.mark.parametrize("shift_sigmas, refused", [(1.0, False), (12.0, True)])
+def test_a_caustic_that_fits_only_with_the_outline_moved_far_is_refused(shift_sigmas, refused):
+    """The ridge points of a lamp's caustic moved off the outline's frame by a known
+    shift, in units of the frame's prior sigma (0.005 R): 1 sigma is the outline's own
+    inaccuracy, and the fit takes it up; 12 sigmas is a caustic that is not this
+    outline's (population 24680-0002: the frame turned 28 deg and shifted 11 sigmas),
+    refused with the part that moved and how far (``MAX_FRAME_SIGMAS`` = 5)."""
+    wall = cf.Circle(300.0)
+    truth = cf.Source.polar(0.8, 1.6, wall)
+    curve = cf.caustics(wall, truth, theta_grid(3000), 1)
+    clean = np.asarray(curve.points[0])[np.asarray(curve.drawn[0])]
+    rng = np.random.default_rng(7)
+    shift = shift_sigmas * 0.005 * 300.0 * np.array([0.6, -0.8])
+    points = (clean[rng.choice(len(clean), 600, replace=False)] + rng.normal(0, 0.3, (600, 2))
+              + shift)
+    res = fit.fit_source(points, wall, bounces=1)
+    assert res.converged is not refused
+    if refused:
+        assert "frame shifted" in res.message and "of its sigmas" in res.message
+        z = float(res.message.split("shifted ")[1].split(" of")[0])
+        assert 0.8 * 0.8 * shift_sigmas < z <= shift_sigmas * 1.05  # the larger component
+    else:
+        assert res.message == ""
+        assert np.allclose(np.asarray(res.params.shift), shift, atol=0.2 * np.abs(shift).max())

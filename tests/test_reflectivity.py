@@ -134,21 +134,25 @@ def test_focusing_factor_is_parametrisation_free_and_matches_a_circle():
     assert lamp_weight(np.array([30.0]), 30.0)[0] == pytest.approx(30 * 30 / (1800 ** 1.5))
 
 
-def test_a_second_order_brighter_than_any_wall_allows_gives_no_number():
-    """The second order's light doubled (the two-order render less the one-order render
-    of the same rays is the second order's light alone): the ratio says r near 1.7, and
-    no wall reflects more than all the light, so the estimate is None with the reason,
-    never a number above 1."""
+@pytest.mark.parametrize("gain, reason", [(2.0, "> 1, which no wall reflects"),
+                                          (1e-4, "r ran to the search's floor")])
+def test_a_second_order_no_wall_makes_gives_no_number(gain, reason):
+    """The second order's light times ``gain`` (the two-order render less the one-order
+    render of the same rays is the second order's light alone). Doubled, the ratio says r
+    near 1.7, and no wall reflects more than all the light; times 1e-4 it says r near
+    1e-4, below the search's floor (1e-3), where the estimate sat as r = 0.001 +- 3e-5
+    (population 24680-0002). Either way the estimate is None with the reason, never a
+    number."""
     two = render.render(make_scene(0.9, bounces=2, rays=10_000_000))
     one = render.render(make_scene(0.9, bounces=1, rays=10_000_000))
-    lum = (one.radiance + 2.0 * (two.radiance - one.radiance)).astype(np.float32)
+    lum = (one.radiance + gain * (two.radiance - one.radiance)).astype(np.float32)
     scene = make_scene(0.9)
     cam = scene.camera
     out = estimate_reflectivity(lum, lambda xy: np.asarray(cam.project(jnp.asarray(xy))),
                                 scene.wall, scene.source, 2)
     no_nan(out)
     assert out.value is None and out.sigma is None
-    assert "> 1, which no wall reflects" in out.reason
+    assert reason in out.reason
 
 
 @pytest.mark.parametrize("r", [0.4, 0.8])

@@ -853,8 +853,9 @@ def _best_log_r(cost, log_h, start):
     """The log r that minimises ``cost`` with log H held at ``log_h``: Brent's method from
     a bracket about ``start`` (a one-dimensional search takes a few tens of evaluations
     where a Nelder-Mead simplex took a few hundred), kept within ``LOG_R_RANGE``."""
-    res = minimize_scalar(_rss_of_log_r, bracket=(start - 0.05, start + 0.05),
-                          args=(cost, log_h), method="brent", options=dict(xtol=1e-8))
+    with np.errstate(invalid="ignore"):  # Brent's parabola through the range's inf walls
+        res = minimize_scalar(_rss_of_log_r, bracket=(start - 0.05, start + 0.05),
+                              args=(cost, log_h), method="brent", options=dict(xtol=1e-8))
     if not (np.isfinite(res.x) and LOG_R_RANGE[0] <= res.x <= LOG_R_RANGE[1]):
         # the bracket ran off (a cost that keeps falling): the bounded search instead
         res = minimize_scalar(_rss_of_log_r, bounds=LOG_R_RANGE, args=(cost, log_h),
@@ -1097,6 +1098,15 @@ def estimate_reflectivity(lum, to_image, wall, source, bounces, options=Reflecti
             bounces_used=[k + 1 for k in vis], psf_sigma_px=psf, points=details,
             reason=f"the bounce orders' brightness gives r = {r_est:.2f}{spread} > 1, which "
             "no wall reflects (saturated or unmodelled light?)")
+    if math.log(r_est) <= LOG_R_RANGE[0] + 1e-6:
+        # The search's floor: the higher orders are darker than any wall makes them (a
+        # caustic the model does not draw there), and r is no measurement (population
+        # 24680-0002: r = 0.001 +- 3e-5 reported for a wall of 0.95).
+        return ReflectivityEstimate(
+            bounces_used=[k + 1 for k in vis], psf_sigma_px=psf, points=details,
+            reason=f"the bounce orders' brightness falls faster than any wall's: r ran to "
+            f"the search's floor ({math.exp(LOG_R_RANGE[0]):g}; light the model does not "
+            "draw?)")
     return ReflectivityEstimate(
         value=float(r_est), sigma=sigma, bounces_used=[k + 1 for k in vis],
         reason=None if sigma is not None else "too few blocks of caustic for a jackknife sigma",

@@ -13,8 +13,8 @@ robust residual variance, inflated by the residuals' correlation along the ridge
 points along its caustic's normal would move (``SourceFitOptions.ridge_bias``).
 """
 
-__all__ = ["MAX_LIGHT_SPREAD", "SourceFit", "SourceFitOptions", "correlation_factor",
-           "fit_source", "light_spread", "normalized", "shadow_grid", "start_grid"]
+__all__ = ["MAX_FRAME_SIGMAS", "MAX_LIGHT_SPREAD", "SourceFit", "SourceFitOptions", "correlation_factor",
+           "fit_source", "frame_verdict", "light_spread", "normalized", "shadow_grid", "start_grid"]
 
 import dataclasses
 import time
@@ -34,6 +34,7 @@ from caustic_fit.fit.residuals import (
     distances,
     make_problem,
     nearest_orders,
+    prior_rows,
     noise_scale,
     residuals,
     shadow_costs,
@@ -359,6 +360,8 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     converged, message = verdict(failed, final, float(out["origin_cost"]), (params, sigma))
     if converged:
         converged, message = _light_verdict(params, sigma, shadowed)
+    if converged:
+        converged, message = frame_verdict(params, problem, shadowed)
     close = [(normalized(solved[i]["value"]), float(cost[i] / cost[best]))
              for i in range(len(solved))
              if i != best and cost[i] <= 1.05 * cost[best] and _differs(solved[i]["value"], params)]
@@ -424,6 +427,30 @@ def _light_verdict(params, sigma, shadowed=False):
                        f"{np.degrees(float(sigma.from_angle)):.1f}, inverse_distance "
                        f"{q:.3f} +- {sq:.3f})")
     return True, ""
+
+
+# The most the fitted frame correction may lie from the outline's frame, in its prior
+# sigmas (the outline's own accuracy): a caustic that fits only with the outline moved
+# farther is not this outline's (population 24680-0002: a lamp inside a deep cup fitted
+# as the sun with the frame turned 28 deg against a 6 deg sigma and moved 11 sigmas).
+MAX_FRAME_SIGMAS = 5.0
+FRAME_NAMES = ("shifted", "shifted", "turned", "scaled")
+
+
+def frame_verdict(params, problem, shadowed=False):
+    """(converged, message) of a converged fit's frame correction: refused where any of
+    its four parts lies more than ``MAX_FRAME_SIGMAS`` of its prior sigma from the
+    outline's frame."""
+    z = np.abs(np.asarray(prior_rows(params, problem))) / float(problem.noise)
+    worst = int(np.argmax(z))
+    if z[worst] <= MAX_FRAME_SIGMAS:
+        return True, ""
+    hint = ("another number of bounces" if shadowed else
+            "the light's 3D window, the packaged pipeline settings light-3d, or another "
+            "number of bounces")
+    return False, (f"the caustic fits only with the outline's frame {FRAME_NAMES[worst]} "
+                   f"{z[worst]:.1f} of its sigmas: the outline or the model is wrong (give the "
+                   f"outline by hand, or try {hint})")
 
 
 # The most a light's direction (``light_spread``) may be uncertain, rad, for the fit to
