@@ -195,6 +195,9 @@ def test_a_caustic_that_fits_only_with_the_outline_moved_far_is_refused(shift_si
         assert "frame shifted" in res.message and "of its sigmas" in res.message
         z = float(res.message.split("shifted ")[1].split(" of")[0])
         assert 0.8 * 0.8 * shift_sigmas < z <= shift_sigmas * 1.05  # the larger component
+        # unchecked (fit-cavity's settings: a start wall's shape is not the truth)
+        unchecked = fit.fit_source(points, wall, 1, fit.SourceFitOptions(max_frame_sigmas=np.inf))
+        assert unchecked.converged and unchecked.message == ""
     else:
         assert res.message == ""
         assert np.allclose(np.asarray(res.params.shift), shift, atol=0.2 * np.abs(shift).max())

@@ -205,6 +205,9 @@ class SourceFitOptions:
             (``SourceFit.bias_covariance``). 0: noise only.
         visible: (x, y, radius) of the disc of the plane the photo shows (cavity frame,
             length units), None for all of it (``FitProblem.visible``).
+        max_frame_sigmas: the most the fitted frame correction may lie from the
+            outline's frame, in its prior sigmas, for the fit to count as converged
+            (``frame_verdict``); inf: unchecked (a wall whose shape is being fitted).
     """
 
     samples: int = 720
@@ -225,6 +228,7 @@ class SourceFitOptions:
     ridge_bias: float = 0.0
     polish_scale: float = 5.0
     visible: tuple[float, float, float] | None = None
+    max_frame_sigmas: float = 5.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -361,7 +365,7 @@ def fit_source(points: Float[ArrayLike, "P 2"], wall: AbstractWall, bounces: int
     if converged:
         converged, message = _light_verdict(params, sigma, shadowed)
     if converged:
-        converged, message = frame_verdict(params, problem, shadowed)
+        converged, message = frame_verdict(params, problem, shadowed, o.max_frame_sigmas)
     close = [(normalized(solved[i]["value"]), float(cost[i] / cost[best]))
              for i in range(len(solved))
              if i != best and cost[i] <= 1.05 * cost[best] and _differs(solved[i]["value"], params)]
@@ -429,21 +433,21 @@ def _light_verdict(params, sigma, shadowed=False):
     return True, ""
 
 
-# The most the fitted frame correction may lie from the outline's frame, in its prior
-# sigmas (the outline's own accuracy): a caustic that fits only with the outline moved
-# farther is not this outline's (population 24680-0002: a lamp inside a deep cup fitted
-# as the sun with the frame turned 28 deg against a 6 deg sigma and moved 11 sigmas).
+# The default of ``SourceFitOptions.max_frame_sigmas``: the prior sigmas are the
+# outline's own accuracy, and a caustic that fits only with the outline moved farther is
+# not this outline's (population 24680-0002: a lamp inside a deep cup fitted as the sun
+# with the frame turned 28 deg against a 6 deg sigma and shifted 11 sigmas).
 MAX_FRAME_SIGMAS = 5.0
 FRAME_NAMES = ("shifted", "shifted", "turned", "scaled")
 
 
-def frame_verdict(params, problem, shadowed=False):
+def frame_verdict(params, problem, shadowed=False, limit=MAX_FRAME_SIGMAS):
     """(converged, message) of a converged fit's frame correction: refused where any of
-    its four parts lies more than ``MAX_FRAME_SIGMAS`` of its prior sigma from the
-    outline's frame."""
+    its four parts lies more than ``limit`` of its prior sigmas from the outline's
+    frame."""
     z = np.abs(np.asarray(prior_rows(params, problem))) / float(problem.noise)
     worst = int(np.argmax(z))
-    if z[worst] <= MAX_FRAME_SIGMAS:
+    if z[worst] <= limit:
         return True, ""
     hint = ("another number of bounces" if shadowed else
             "the light's 3D window, the packaged pipeline settings light-3d, or another "

@@ -110,7 +110,8 @@ def fit_options(settings, wall, scale_px=None, turn_sigma=0.0):
         score_scale=st.score_scale, score_coverage=st.score_coverage_weight,
         rtol=so.rtol, atol=so.atol, max_steps=so.max_steps, loose_points=so.loose_points,
         shadows=shadow_grid(*s.shadow_range) if s.shadow_range else (),
-        ridge_bias=settings.extraction.bias_sigma_px / scale_px if scale_px else 0.0)
+        ridge_bias=settings.extraction.bias_sigma_px / scale_px if scale_px else 0.0,
+        max_frame_sigmas=fr.max_sigmas or math.inf)  # 0: unchecked
 
 
 def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: Settings,

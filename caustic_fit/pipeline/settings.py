@@ -65,6 +65,7 @@ RANGES = {
     "frame.shift_sigma": Range(0, above=True),
     "frame.rotation_sigma_deg": Range(0, above=True),
     "frame.scale_sigma": Range(0, above=True),
+    "frame.max_sigmas": Range(0),  # 0: unchecked
 }
 
 
@@ -123,11 +124,13 @@ class Robust:
 
 @dataclasses.dataclass(frozen=True)
 class Frame:
-    """Prior sigmas of the outline's frame correction (shift / R, degrees, log scale)."""
+    """Prior sigmas of the outline's frame correction (shift / R, degrees, log scale),
+    and the most the fitted correction may lie from the outline's frame, in them."""
 
     shift_sigma: float
     rotation_sigma_deg: float
     scale_sigma: float
+    max_sigmas: float
 
 
 @dataclasses.dataclass(frozen=True)
