@@ -13,8 +13,9 @@ robust residual variance, inflated by the residuals' correlation along the ridge
 points along its caustic's normal would move (``SourceFitOptions.ridge_bias``).
 """
 
-__all__ = ["MAX_FRAME_SIGMAS", "MAX_LIGHT_SPREAD", "SourceFit", "SourceFitOptions", "correlation_factor",
-           "fit_source", "frame_verdict", "light_spread", "normalized", "shadow_grid", "start_grid"]
+__all__ = ["MAX_FRAME_SIGMAS", "MAX_LIGHT_SPREAD", "SourceFit", "SourceFitOptions",
+           "correlation_factor", "fit_source", "frame_verdict", "light_spread", "normalized",
+           "shadow_grid", "start_grid"]
 
 import dataclasses
 import time
@@ -34,8 +35,8 @@ from caustic_fit.fit.residuals import (
     distances,
     make_problem,
     nearest_orders,
-    prior_rows,
     noise_scale,
+    prior_rows,
     residuals,
     shadow_costs,
 )
