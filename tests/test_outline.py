@@ -297,3 +297,54 @@ SEEN_RIM = ImageEllipse.make((400.0, 400.0), (300.0, 290.0), 0.0)
 def test_a_plane_candidate_must_be_seen_apart_from_the_rim(ell, arc, seen):
     pts, grad = _arc_edges(ell, *arc)
     assert outline.seen_apart(ell, SEEN_RIM, pts, grad) is seen
+
+
+def _banded_disc(band_px, lit_arc, n=500, s=4, seed=5):
+    """A top-down floor (a circle of radius 180 px about (250.4, 249.7)) inside a rim band
+    ``band_px`` wide, by exact pixel coverage (s x s subsamples), blurred by a 1 px PSF,
+    with 1% noise. On the image angles in ``lit_arc`` (deg, v down) the rim's top is lit as
+    brightly as the floor (0.3) against the cup's shadow on the table (0.05): only the
+    band's outer edge shows. Elsewhere the floor lies in the rim's shadow (0.08) below a
+    bright rim (0.8) on a lit table (0.6): the inner edge is the strong one."""
+    import cv2
+
+    cx, cy, R = 250.4, 249.7, 180.0
+    g = (np.arange(n * s) + 0.5) / s - 0.5
+    du, dv = g[None, :] - cx, g[:, None] - cy
+    r, ang = np.hypot(du, dv), np.degrees(np.arctan2(dv, du))
+    lit = (ang >= lit_arc[0]) & (ang < lit_arc[1])
+    floor, rim, table = (np.where(lit, a, b) for a, b in ((0.3, 0.08), (0.3, 0.8), (0.05, 0.6)))
+    fine = np.where(r < R, floor, np.where(r < R + band_px, rim, table)).astype(np.float32)
+    img = cv2.GaussianBlur(fine.reshape(n, s, n, s).mean((1, 3)), (0, 0), 1.0)
+    rng = np.random.default_rng(seed)
+    return (img + rng.normal(0, 0.01, img.shape)).astype(np.float32), (cx, cy, R)
+
+
+@pytest.mark.parametrize("band_px, lit_arc", [(3.0, (-150, 20)), (4.0, (30, 170)),
+                                              (2.0, (-180, -30))])
+def test_two_edges_finds_the_floor_where_the_rim_is_lit_like_it(band_px, lit_arc):
+    """Where the rim's top is lit like the floor, its edge there is the band's outer one
+    (population 24680-0001). One ellipse through the edges (``refine``) is about half a
+    band off in centre or size; ``two_edges`` fits the band's inner curve with each arc on
+    its own edge: within 0.3 px of the circle in centre and radius (measured: centre 0.01-
+    0.05 px, axes 0.02-0.24 px short, the most for the 2 px band, whose two blurred edges
+    pull at each other's gradient)."""
+    img, (cx, cy, R) = _banded_disc(band_px, lit_arc)
+    start = outline.ImageEllipse.make((cx + 1.0, cy - 0.5), (R + 1.5, R + 0.5), 0.0)
+    one = outline.refine(img, outline.refine(img, start, half_px=4.0))
+    off = lambda e: max(np.hypot(e.center[0] - cx, e.center[1] - cy),  # noqa: E731
+                        *np.abs(np.array(e.axes) - R))
+    assert off(one) > 0.3 * band_px  # the mixture: what the change is for
+    two = outline.two_edges(img, one)
+    assert off(two) < 0.3
+
+
+@pytest.mark.parametrize("lit_arc", [(-180, 180), (0, 0)])
+def test_two_edges_leaves_one_edge_all_round_alone(lit_arc):
+    """The same disc lit all round like its rim (one edge, the band's outer one) or
+    shadowed all round (the inner edge strongest everywhere): one curve fits, and
+    ``two_edges`` returns the outline it was given."""
+    img, (cx, cy, R) = _banded_disc(3.0, lit_arc)
+    start = outline.ImageEllipse.make((cx, cy), (R + 1.5, R + 1.5), 0.0)
+    one = outline.refine(img, outline.refine(img, start, half_px=4.0))
+    assert outline.two_edges(img, one) == one

@@ -621,16 +621,123 @@ def refine(lum, ell, half_px=None, n=720, seam=False):
     """
     half = half_px or max(3.0, 0.012 * ell.axes[0])
     pts, keep = normal_edges(lum, *ell.points(n), half, seam=seam)
-    found, cur = keep, ell
-    for _ in range(3):
+    return _robust_fit(pts[keep], ell)[0]
+
+
+def _signed_gap(ell, pts):
+    """(P,) how far each point lies outside ``ell``, px (as ``refine`` measures it)."""
+    return (ell.gauge(pts) - 1) * ell.axes[1]
+
+
+def _robust_fit(pts, start, rounds=3):
+    """An ellipse fitted to ``pts`` (P, 2), three times, leaving out those beyond 3
+    robust sigmas (at least 0.3 px) of the last fit: (ellipse, the points' robust
+    scatter about it, px); ``start`` where fewer than 20 points are left."""
+    cur, keep = start, np.ones(len(pts), bool)
+    for _ in range(rounds):
         if keep.sum() < 20:
-            return cur
+            break
         cur = ImageEllipse.from_cv(cv2.fitEllipseDirect(pts[keep].astype(np.float32)))
-        x, y = cur.local(pts)
-        res = (np.hypot(x / cur.axes[0], y / cur.axes[1]) - 1) * cur.axes[1]
+        res = _signed_gap(cur, pts)
         mad = 1.4826 * np.median(np.abs(res[keep])) + 1e-3
-        keep = found & (np.abs(res) < max(3 * mad, 0.3))
-    return cur
+        keep = np.abs(res) < max(3 * mad, 0.3)
+    return cur, 1.4826 * float(np.median(np.abs(_signed_gap(cur, pts))))
+
+
+def _low_harmonics(phi):
+    """(len(phi), 5) the Fourier basis of orders 0-2 at angles ``phi``: what an ellipse's
+    five parameters absorb of a near-round outline's radial offsets."""
+    return np.stack([np.ones_like(phi), np.cos(phi), np.sin(phi), np.cos(2 * phi),
+                     np.sin(2 * phi)], 1)
+
+
+def _best_arc(phi, r, step):
+    """The arc whose indicator, less its orders 0-2, best explains the offsets ``r`` at
+    angles ``phi`` (B,), times a width: (lo, hi, width, explained share of r's variance)
+    over arc ends every ``step`` rad, or None."""
+    basis = _low_harmonics(phi)
+    project = basis @ np.linalg.pinv(basis)
+    r = r - project @ r
+    total = float(r @ r)
+    ends = np.arange(-np.pi, np.pi, step)
+    lo, hi = np.meshgrid(ends, ends, indexing="ij")
+    pick = hi > lo
+    lo, hi = lo[pick], hi[pick]
+    arc = ((phi[None] >= lo[:, None]) & (phi[None] < hi[:, None])).astype(float)
+    share = arc.mean(1)
+    arc = arc - arc @ project.T  # what the ellipse leaves of each arc's step
+    norm = np.einsum("ij,ij->i", arc, arc)
+    width = arc @ r / np.maximum(norm, 1e-12)
+    gain = width * (arc @ r)
+    gain[(share < TWO_EDGE_SHARE) | (share > 1 - TWO_EDGE_SHARE)] = -np.inf
+    k = int(np.argmax(gain))
+    if total <= 0 or not np.isfinite(gain[k]):
+        return None
+    return float(lo[k]), float(hi[k]), float(width[k]), float(gain[k] / total)
+
+
+# A rim band's two edges are told apart from one curve where the step of one arc explains
+# at least TWO_EDGE_EXPLAINED of the edges' radial offsets beyond the ellipse's own five
+# parameters, each arc holds at least TWO_EDGE_SHARE of the circumference, and the step is
+# 1.5 px to 10% of the axis, at least 6 of its own sigmas; arc ends every ARC_STEP_DEG.
+TWO_EDGE_EXPLAINED, TWO_EDGE_SHARE, ARC_STEP_DEG = 0.6, 0.15, 2.5
+
+
+def two_edges(lum, ell, n=720, bins=144):
+    """The floor's outline where its edge runs along the rim band's inner edge on one arc
+    and along its outer edge on the rest, or ``ell`` itself.
+
+    A rim whose top is lit as brightly as the floor shows no inner edge there, only its
+    outer one against the table; where the floor lies in the rim's shadow, the inner edge
+    is the strong one. The light decides which: the rim's shadow meets the wall at two
+    points, so the two kinds of edge hold two arcs. One ellipse through both is a band's
+    width wrong in places (population 24680-0001: 1.2-2 px in the axes, 1.6 px in the
+    centre, turned 3.6 deg; a lamp outside fitted 11 sigmas off). The edges along ``n``
+    normals (``refine``'s: the strongest gradient within 1.2% of the major axis) are
+    fitted with one ellipse, their radial offsets from it binned by angle (``bins``; a
+    bin's median), and the arc whose step of constant width best explains the offsets
+    beyond what the ellipse absorbs is found (``_best_arc``: linear in the width). Where
+    it explains enough (``TWO_EDGE_EXPLAINED``) and the step is wide and sure enough, the
+    edges of the arc whose offsets are the larger are moved in by the width and the
+    ellipse is fitted again: the band's inner edge. Only ``refine``'s edges are used: a
+    band wider than its window is seen as one edge there, and left alone.
+
+    Arguments:
+        lum: (H, W) float32 linear luminance. ell: the refined outline, ``ImageEllipse``.
+        n: normals sampled. bins: angular bins of the offsets.
+
+    Returns:
+        ``ImageEllipse``. Nothing is raised.
+    """
+    a = ell.axes[0]
+    p, nrm = ell.points(n)
+    pts, keep = normal_edges(lum, p, nrm, max(3.0, 0.012 * a))  # ``refine``'s edges
+    pts, nrm = pts[keep], nrm[keep]
+    if len(pts) < 40:
+        return ell
+    one, _ = _robust_fit(pts, ell)
+    gap = _signed_gap(one, pts)
+    phi = np.arctan2(*(pts - np.asarray(one.center)).T[::-1])
+    which = np.clip(((phi + np.pi) / (2 * np.pi) * bins).astype(int), 0, bins - 1)
+    held = np.bincount(which, minlength=bins)
+    full = held >= 2
+    if full.sum() < 0.8 * bins:
+        return ell
+    centres = -np.pi + (np.arange(bins) + 0.5) * 2 * np.pi / bins
+    # a bin's median: a caustic or a glint takes a few normals, not the bin
+    med = np.array([np.median(gap[which == k]) if full[k] else 0.0 for k in range(bins)])
+    found = _best_arc(centres[full], med[full], math.radians(ARC_STEP_DEG))
+    if found is None:
+        return ell
+    lo, hi, width, explained = found
+    spread = 1.4826 * np.median(np.abs(gap - med[which]))  # the edges' own scatter
+    sigma = spread / math.sqrt(len(pts) / 4)  # of a step over a quarter of the points
+    if not (explained >= TWO_EDGE_EXPLAINED and 1.5 <= abs(width) <= 0.1 * a
+            and abs(width) >= 6 * sigma):
+        return ell
+    arc = (phi >= lo) & (phi < hi)
+    outer = arc if width > 0 else ~arc
+    return _robust_fit(pts - (outer * abs(width))[:, None] * nrm, one)[0]
 
 
 def find_outline(lum, cavity_aspect=1.0, rng=None, rounds=8):
@@ -691,6 +798,11 @@ def find_outlines(lum, cavity_aspect=1.0, rng=None, rounds=8):
             raise OutlineNotFound(NO_OUTLINE.format("the candidate inside the rim is a "
                                              "caustic's bright arc"))
     plane = refine(lum, refine(lum, pick, half_px=max(3.0, 2.5 / f), seam=seam), seam=seam)
+    if not seam and rim == pick:
+        # a top-down view whose floor's edge is the rim band's inner edge where it shows,
+        # its outer one elsewhere (a view with a rim found apart from the floor's edge may
+        # be oblique: the band there is the far wall, of no constant width)
+        plane = two_edges(lum, plane)
     return plane, (None if rim == pick else rim)
 
 
