@@ -27,7 +27,7 @@ import math
 import numpy as np
 
 import caustic_fit
-from caustic_fit.pipeline.population import R, _camera_of, judge, light_error
+from caustic_fit.pipeline.population import R, camera_of, judge, light_error
 from caustic_fit.pipeline.roundtrip import estimated, rendered_photo, truth_of
 from caustic_fit.pipeline.settings import load_settings
 from caustic_fit.render import parse_scene
@@ -111,7 +111,7 @@ def main():
                     tables = scene_tables(rng, tilt, offset, light)
                     tables["render"] = {"rays": args.rays, "seed": int(rng.integers(2**31))}
                     scene = parse_scene(tables)
-                    camera = _camera_of(scene)
+                    camera = camera_of(scene)
                     name = f"t{tilt:.0f}-pp{offset * 100:.0f}-{light.replace(' ', '_')}-{k}"
                     if light not in args.lights or tilt not in args.tilts:
                         continue

@@ -15,7 +15,7 @@ from pathlib import Path
 import caustic_fit
 from caustic_fit import pipeline
 from caustic_fit.config import release_compiled
-from caustic_fit.pipeline.population import _camera_of, draw_scene
+from caustic_fit.pipeline.population import camera_of, draw_scene
 from caustic_fit.pipeline.roundtrip import trip
 from caustic_fit.render import parse_scene
 
@@ -36,7 +36,7 @@ def main():
         seed, i = (int(v) for v in spec.split(":"))
         tables, cats = draw_scene(seed, i)
         scene = parse_scene(tables)
-        camera = _camera_of(scene) if tables["camera"]["kind"] == "pinhole" else None
+        camera = camera_of(scene) if tables["camera"]["kind"] == "pinhole" else None
         trip(scene, spec, settings, camera=camera)
         release_compiled()
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # kB on Linux

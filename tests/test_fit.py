@@ -20,7 +20,7 @@ from caustic_fit.optics.caustic import theta_grid
 from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.plane import plane_map
 from caustic_fit.pipeline import load_settings
-from caustic_fit.pipeline.estimate import fit_options, source_position
+from caustic_fit.pipeline.estimate import fit_options, scattered_ridges, source_position
 from caustic_fit.pipeline.measure import Measurement, outline_turn_sigma
 
 
@@ -201,3 +201,22 @@ def test_a_caustic_that_fits_only_with_the_outline_moved_far_is_refused(shift_si
     else:
         assert res.message == ""
         assert np.allclose(np.asarray(res.params.shift), shift, atol=0.2 * np.abs(shift).max())
+
+
+@pytest.mark.parametrize("noise_px, widths, limit, refused", [
+    (0.4, [1.6, 1.5, 1.7], 2.0, False),   # a right fit (population 2026-0000: 0.25 widths)
+    (1.8, [1.8, 1.7, 1.9], 2.0, False),   # the most a right fit scattered (24680-0003: 0.98)
+    (5.2, [1.5, 1.4, 1.6], 2.0, True),    # 13579-0011: 13 of 25 points, a lamp fitted as the sun
+    (3.2, [1.5, 1.6, 1.4], 2.0, True),    # just beyond two widths
+    (1.9, [0.3, 0.4], 2.0, False),        # narrow ridges: the width counts as at least 1 px
+    (5.2, [1.5], 0.0, False),             # 0: unchecked (fit-cavity's settings)
+])
+def test_ridge_points_that_scatter_more_than_a_ridge_is_wide_are_no_caustic(
+        noise_px, widths, limit, refused):
+    """A ridge point is placed to a fraction of its width; points that scatter about the
+    best-fitting caustic by more than that width are mostly not on it."""
+    why = scattered_ridges(noise_px, np.asarray(widths), limit)
+    assert (why is not None) is refused
+    if refused:
+        assert why.startswith("no caustic ridges found: the ridge points scatter")
+        assert f"{noise_px:.1f} px" in why

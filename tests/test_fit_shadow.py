@@ -27,7 +27,7 @@ from caustic_fit import fit
 from caustic_fit.optics.caustic import theta_grid
 from caustic_fit.optics.lit import shadow_of
 from caustic_fit.pipeline.estimate import COMPARABLE_CHI2, ambiguity_checked
-from caustic_fit.pipeline.population import _camera_of, judge
+from caustic_fit.pipeline.population import camera_of, judge
 from caustic_fit.pipeline.roundtrip import trip
 from caustic_fit.pipeline.settings import load_settings
 from caustic_fit.render import parse_scene
@@ -184,7 +184,7 @@ def test_a_tilted_lamp_inside_seen_along_its_window_edge_is_right():
     fit put the lamp on the wall, 225 px off, and without the window it is refused.)"""
     scene = parse_scene(TILTED)
     row = trip(scene, "tilted", load_settings("estimate-source", "light-3d"),
-               camera=_camera_of(scene))
+               camera=camera_of(scene))
     status, err, z = judge(row, inside=True)
     assert row["converged"], row.get("error") or row.get("message")
     assert err["position_px"] <= 2.0 and max(abs(z["x"]), abs(z["y"])) <= 3, (err, z)

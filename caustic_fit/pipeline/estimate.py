@@ -48,8 +48,8 @@ from caustic_fit.specs import wall_to_dict
 
 __all__ = ["AMBIGUOUS", "COMPARABLE_CHI2", "PhotoFit", "ambiguity_checked", "data_frame_px",
            "estimate_photo", "finite_or_null", "fit_options", "light_3d_doc",
-           "photo_doc", "reflectivity_doc", "source_doc", "source_position", "view_doc",
-           "view_spread"]
+           "photo_doc", "reflectivity_doc", "scattered_ridges", "source_doc",
+           "source_position", "view_doc", "view_spread"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,6 +166,10 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
         # Ridge points that no caustic of the model passes through: edges, glints, noise.
         raise NoRidgesFound(f"no caustic ridges found: only {int(inlier.sum())} of {len(d)} "
                             "ridge points lie on the best-fitting model caustic")
+    scattered = scattered_ridges(res.noise * scale, m.ridges.sigma,
+                                 settings.extraction.max_scatter_widths)
+    if res.converged and scattered:
+        raise NoRidgesFound(scattered)
     tau = res.correlation
     res = view_spread(ambiguity_checked(res, tau), m, wall, bounces, options)
     refl = None
@@ -179,6 +183,27 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
                "checks": fitted - measured - sum(res.seconds.values()),
                "reflectivity": time.perf_counter() - fitted}
     return PhotoFit(str(photo), lum, m, wall, bounces, res, d, refl, doc, seconds)
+
+
+def scattered_ridges(noise_px: float, widths_px, limit: float = 2.0) -> str | None:
+    """Why the ridge points are no caustic of the model, or None: their robust scatter
+    about the best-fitting caustic (``noise_px``) is more than ``limit`` times a ridge's
+    own width (the median of ``widths_px``, the fitted PSF sigmas; at least 1 px); a
+    ``limit`` of 0 checks nothing.
+
+    A ridge point's position is known to a fraction of its width (its noise over its
+    contrast); points that scatter more about the caustic are mostly not on it. On the
+    18 fitted scenes among 28 of populations 2026, 13579 and 24680
+    (benchmarks/bench_fit_noise.py) the right answers scatter 0.10-0.98 widths, the
+    imprecise one 1.20; a lamp inside fitted as the sun from 13 of 25 points (13579-0011)
+    scattered 3.47. The packaged limit is 2 (``[extraction] max_scatter_widths``).
+    """
+    width = max(1.0, float(np.median(widths_px))) if len(widths_px) else 1.0
+    if limit <= 0 or noise_px <= limit * width:
+        return None
+    return (f"no caustic ridges found: the ridge points scatter {noise_px:.1f} px about the "
+            f"best-fitting model caustic, more than {limit:g} ridge widths ({width:.1f} px "
+            "each)")
 
 
 def photo_doc(photo, m, wall, res, bounces, d, inlier, tau, refl):

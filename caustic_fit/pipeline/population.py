@@ -21,7 +21,7 @@ from caustic_fit.photo.calibration import Camera
 from caustic_fit.pipeline.roundtrip import angle_error, trip
 from caustic_fit.render import camera_matrix, parse_scene
 
-__all__ = ["BOUNDS", "CATEGORIES", "RANGES", "draw_scene", "judge", "light_error",
+__all__ = ["BOUNDS", "CATEGORIES", "RANGES", "camera_of", "draw_scene", "judge", "light_error",
            "run_population", "summarize", "table"]
 
 R = 40.0  # mm: the walls' mean size (the caustic is scale-free; the camera sets the px)
@@ -184,7 +184,7 @@ def light_error(row: dict) -> dict | None:
     return out
 
 
-def _camera_of(scene):
+def camera_of(scene):
     """The ``Camera`` of a pinhole scene (its calibration, as a user would have it)."""
     K, dist, _, _ = camera_matrix(scene.camera)
     return Camera(np.asarray(K, float), np.asarray(dist, float).ravel(),
@@ -204,7 +204,7 @@ def run_population(n, seed: int, settings, done=None) -> list[dict]:
     for i in (range(n) if isinstance(n, int) else n):
         tables, cats = draw_scene(seed, i)
         scene = parse_scene(tables)
-        camera = _camera_of(scene) if tables["camera"]["kind"] == "pinhole" else None
+        camera = camera_of(scene) if tables["camera"]["kind"] == "pinhole" else None
         name = f"random-{seed}-{i:04d}"
         row = trip(scene, name, settings, camera=camera)
         status, err, z = judge(row, "lamp inside" in cats)

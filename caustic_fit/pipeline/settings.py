@@ -47,6 +47,7 @@ RANGES = {
     "extraction.max_points": Range(10, limit=1_000_000),  # < 10: "no caustic ridges"
     "extraction.min_inlier_fraction": Range(0, high=1),
     "extraction.bias_sigma_px": Range(0, high=10),
+    "extraction.max_scatter_widths": Range(0),  # 0: unchecked
     "model.bounces": Range(1, limit=MAX_BOUNCES),
     "model.samples": Range(8, limit=MAX_SAMPLES),
     "model.shadow_range": Range(0, high=2),
@@ -78,6 +79,7 @@ class Extraction:
     max_points: int
     min_inlier_fraction: float
     bias_sigma_px: float
+    max_scatter_widths: float
 
 
 @dataclasses.dataclass(frozen=True)
