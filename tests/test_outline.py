@@ -348,3 +348,25 @@ def test_two_edges_leaves_one_edge_all_round_alone(lit_arc):
     start = outline.ImageEllipse.make((cx, cy), (R + 1.5, R + 1.5), 0.0)
     one = outline.refine(img, outline.refine(img, start, half_px=4.0))
     assert outline.two_edges(img, one) == one
+
+
+@pytest.mark.parametrize("inside_px", [4.0, 5.0, 6.0])
+def test_two_edges_takes_no_caustic_along_the_wall_for_a_band(inside_px):
+    """A single floor edge (floor 0.3, table 0.05) with a caustic's bright line 4-6 px
+    inside it along half the circumference (a reviewer's scene): the line's outer flank
+    makes a step of constant width as a band's would, but its edge darkens outwards as
+    the floor's does, where a band's two arcs turn opposite ways. ``two_edges`` leaves
+    the outline alone (it moved it 1.6-4 px before the polarity was checked)."""
+    import cv2
+
+    n, s, (cx, cy, R) = 480, 4, (240.37, 239.79, 200.0)
+    g = (np.arange(n * s) + 0.5) / s - 0.5
+    du, dv = g[None, :] - cx, g[:, None] - cy
+    r, ang = np.hypot(du, dv), np.degrees(np.arctan2(dv, du))
+    line = np.exp(-0.5 * ((r - (R - inside_px)) / 0.8) ** 2) * ((ang >= -20) & (ang < 160))
+    fine = (np.where(r < R, 0.3, 0.05) + 1.0 * line).astype(np.float32)
+    img = cv2.GaussianBlur(fine.reshape(n, s, n, s).mean((1, 3)), (0, 0), 1.0)
+    img = (img + np.random.default_rng(4).normal(0, 0.01, img.shape)).astype(np.float32)
+    start = outline.ImageEllipse.make((cx + 1.2, cy - 0.9), (R + 0.8, R - 0.5), 0.0)
+    one = outline.refine(img, outline.refine(img, start, half_px=3.0))
+    assert outline.two_edges(img, one) == one

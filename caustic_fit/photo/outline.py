@@ -699,8 +699,12 @@ def two_edges(lum, ell, n=720, bins=144):
     beyond what the ellipse absorbs is found (``_best_arc``: linear in the width). Where
     it explains enough (``TWO_EDGE_EXPLAINED``) and the step is wide and sure enough, the
     edges of the arc whose offsets are the larger are moved in by the width and the
-    ellipse is fitted again: the band's inner edge. Only ``refine``'s edges are used: a
-    band wider than its window is seen as one edge there, and left alone.
+    ellipse is fitted again: the band's inner edge. The two arcs' edges must turn
+    opposite ways (the inner one brightening into the lit rim, the outer one darkening
+    into the cup's shadow, or the reverse); a caustic's line along the wall makes a step
+    whose edges turn alike. Only ``refine``'s edges are used: a band much wider than its
+    window (over about 4 px at a 3 px window) is corrected only part of the way, or left
+    alone.
 
     Arguments:
         lum: (H, W) float32 linear luminance. ell: the refined outline, ``ImageEllipse``.
@@ -737,6 +741,16 @@ def two_edges(lum, ell, n=720, bins=144):
         return ell
     arc = (phi >= lo) & (phi < hi)
     outer = arc if width > 0 else ~arc
+    # Where the rim's shadow darkens the floor the inner edge brightens outwards; where
+    # the rim's top is lit like the floor the outer edge meets the cup's shadow on the
+    # table and darkens. A step whose two arcs' edges turn the same way is something
+    # else: a caustic's bright line along the wall, its outer flank darkening like the
+    # floor's edge beyond it (a reviewer's drawn scenes: 1-2.5 px off made 1.6-4 px).
+    turn = np.sign(np.diff(blurred_profiles(
+        np.asarray(lum, np.float32), pts[:, None, :] + np.array([-1.0, 1.0])[None, :, None]
+        * nrm[:, None, :], 1.0), axis=1)[:, 0])
+    if np.median(turn[outer]) * np.median(turn[~outer]) >= 0:
+        return ell
     return _robust_fit(pts - (outer * abs(width))[:, None] * nrm, one)[0]
 
 
