@@ -16,11 +16,10 @@ import argparse
 import collections
 import dataclasses
 
-import numpy as np
-
 import caustic_fit
 from caustic_fit.config import release_compiled
 from caustic_fit.pipeline import load_settings, population
+from caustic_fit.pipeline.estimate import ridge_width_px
 from caustic_fit.pipeline.roundtrip import trip
 from caustic_fit.render import parse_scene
 
@@ -50,7 +49,7 @@ def main():
                 print(f"{seed}-{i:04d}   {status:<9} {'':>8} {'':>8} {'':>6}  {row['error']}")
                 continue
             noise = pf.doc["fit"]["noise_px"]
-            width = max(1.0, float(np.median(pf.measurement.ridges.sigma)))
+            width = ridge_width_px(pf.measurement.ridges.sigma)
             worst[status] = max(worst[status], noise / width)
             print(f"{seed}-{i:04d}   {status:<9} {noise:>8.3f} {width:>8.2f} "
                   f"{noise / width:>6.2f}", flush=True)

@@ -407,10 +407,8 @@ def _light_verdict(params, sigma, shadowed=False):
     (``MAX_LIGHT_SPREAD``); what to try names the light's 3D window unless the fit
     (``shadowed``) had it."""
     q, sq = float(params.inverse_distance), float(sigma.inverse_distance)
-    hint = ("the outline may be wrong, or the photo show other orders (try another number "
-            "of bounces)" if shadowed else
-            "the model may draw orders the rim's shadow hides (try the light's 3D window, "
-            "the packaged pipeline settings light-3d, or another number of bounces)")
+    hint = ("the outline may be wrong, or the photo show other orders" if shadowed else
+            "the model may draw orders the rim's shadow hides") + f" (try {_to_try(shadowed)})"
     if q < -3 * sq:
         # No lamp or sun sends converging light; within its sigma of 0 it is parallel light.
         return False, (f"the fitted light converges (inverse_distance {q:.4f} +- {sq:.4f} "
@@ -450,12 +448,16 @@ def frame_verdict(params, problem, shadowed=False, limit=MAX_FRAME_SIGMAS):
     worst = int(np.argmax(z))
     if z[worst] <= limit:
         return True, ""
-    hint = ("another number of bounces" if shadowed else
-            "the light's 3D window, the packaged pipeline settings light-3d, or another "
-            "number of bounces")
     return False, (f"the caustic fits only with the outline's frame {FRAME_NAMES[worst]} "
                    f"{z[worst]:.1f} of its sigmas: the outline or the model is wrong (give the "
-                   f"outline by hand, or try {hint})")
+                   f"outline by hand, or try {_to_try(shadowed)})")
+
+
+def _to_try(shadowed):
+    """What a refused fit may try: other bounces, and the light's 3D window unless the
+    fit (``shadowed``) had it."""
+    return ("another number of bounces" if shadowed else "the light's 3D window, the "
+            "packaged pipeline settings light-3d, or another number of bounces")
 
 
 # The most a light's direction (``light_spread``) may be uncertain, rad, for the fit to

@@ -62,10 +62,11 @@ from caustic_fit.errors import OutlineNotFound
 from caustic_fit.photo.ellipse import ImageEllipse
 from caustic_fit.photo.plane import circle_poses
 
-__all__ = ["NO_OUTLINE", "SECTORS", "WORK_PX", "batch_coverage", "blurred_profiles", "bright_arc",
-           "choose_plane", "edge_points", "ellipse_params", "find_outline", "find_outlines",
-           "inner_band_edge", "normal_edges", "ransac_candidates", "refine", "seam_below_rim",
-           "seen_all_round", "seen_apart"]
+__all__ = ["NO_OUTLINE", "SECTORS", "WORK_PX", "across_edges", "batch_coverage",
+           "blurred_profiles", "bright_arc", "choose_plane", "edge_points", "ellipse_params",
+           "find_outline", "find_outlines", "inner_band_edge", "normal_edges",
+           "ransac_candidates", "refine", "seam_below_rim", "seen_all_round", "seen_apart",
+           "two_edges"]
 
 WORK_PX = 800  # the longest side of the copy the RANSAC search runs on
 SECTORS = 72
@@ -603,6 +604,14 @@ def normal_edges(lum, p, nrm, half, seam=False, polarity=0):
     return pts, keep
 
 
+def across_edges(lum, pts, nrm, reach):
+    """(P,) how much brighter the image is ``reach`` px outside each edge point ``pts``
+    (P, 2) than as far inside, along its unit normal ``nrm`` (P, 2), blurred 1 px: the
+    sign is the edge's polarity."""
+    q = pts[:, None, :] + np.array([-reach, reach])[None, :, None] * nrm[:, None, :]
+    return np.diff(blurred_profiles(np.asarray(lum, np.float32), q, 1.0), axis=1)[:, 0]
+
+
 def refine(lum, ell, half_px=None, n=720, seam=False):
     """Subpixel outline: strongest gradient (or darkest seam) along ``n`` normals, then a
     robust ellipse fit.
@@ -746,9 +755,7 @@ def two_edges(lum, ell, n=720, bins=144):
     # table and darkens. A step whose two arcs' edges turn the same way is something
     # else: a caustic's bright line along the wall, its outer flank darkening like the
     # floor's edge beyond it (a reviewer's drawn scenes: 1-2.5 px off made 1.6-4 px).
-    turn = np.sign(np.diff(blurred_profiles(
-        np.asarray(lum, np.float32), pts[:, None, :] + np.array([-1.0, 1.0])[None, :, None]
-        * nrm[:, None, :], 1.0), axis=1)[:, 0])
+    turn = np.sign(across_edges(lum, pts, nrm, 1.0))
     if np.median(turn[outer]) * np.median(turn[~outer]) >= 0:
         return ell
     return _robust_fit(pts - (outer * abs(width))[:, None] * nrm, one)[0]

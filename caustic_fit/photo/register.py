@@ -45,7 +45,7 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
-from caustic_fit.photo.outline import blurred_profiles, normal_edges
+from caustic_fit.photo.outline import across_edges, normal_edges
 from caustic_fit.photo.plane import PlaneMap, footprint_ellipse
 
 __all__ = ["Registration", "register_wall", "trace_outline"]
@@ -313,8 +313,7 @@ def _start_polarity(lum, p, nrm, probes):
         near, held = normal_edges(lum, p, nrm, probe)
         if held.mean() < _HELD:
             continue
-        q = near[held, None, :] + np.array([-2.0, 2.0])[None, :, None] * nrm[held, None, :]
-        brighter = np.mean(np.diff(blurred_profiles(lum, q, 1.0), axis=1)[:, 0] > 0)
+        brighter = np.mean(across_edges(lum, near[held], nrm[held], 2.0) > 0)
         if max(brighter, 1 - brighter) >= 2 / 3:
             return 1 if brighter > 0.5 else -1
     return 0

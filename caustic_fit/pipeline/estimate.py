@@ -48,7 +48,7 @@ from caustic_fit.specs import wall_to_dict
 
 __all__ = ["AMBIGUOUS", "COMPARABLE_CHI2", "PhotoFit", "ambiguity_checked", "data_frame_px",
            "estimate_photo", "finite_or_null", "fit_options", "light_3d_doc",
-           "photo_doc", "reflectivity_doc", "scattered_ridges", "source_doc",
+           "photo_doc", "reflectivity_doc", "ridge_width_px", "scattered_ridges", "source_doc",
            "source_position", "view_doc", "view_spread"]
 
 
@@ -185,6 +185,12 @@ def estimate_photo(lum: Float[np.ndarray, "H W"], wall: AbstractWall, settings: 
     return PhotoFit(str(photo), lum, m, wall, bounces, res, d, refl, doc, seconds)
 
 
+def ridge_width_px(widths_px) -> float:
+    """A photo's ridge width, px: the median of its ridges' fitted PSF sigmas
+    ``widths_px``, at least 1 px (1 where there are none)."""
+    return max(1.0, float(np.median(widths_px))) if len(widths_px) else 1.0
+
+
 def scattered_ridges(noise_px: float, widths_px, limit: float = 2.0) -> str | None:
     """Why the ridge points are no caustic of the model, or None: their robust scatter
     about the best-fitting caustic (``noise_px``) is more than ``limit`` times a ridge's
@@ -198,7 +204,7 @@ def scattered_ridges(noise_px: float, widths_px, limit: float = 2.0) -> str | No
     imprecise one 1.20; a lamp inside fitted as the sun from 13 of 25 points (13579-0011)
     scattered 3.47. The packaged limit is 2 (``[extraction] max_scatter_widths``).
     """
-    width = max(1.0, float(np.median(widths_px))) if len(widths_px) else 1.0
+    width = ridge_width_px(widths_px)
     if limit <= 0 or noise_px <= limit * width:
         return None
     return (f"no caustic ridges found: the ridge points scatter {noise_px:.1f} px about the "

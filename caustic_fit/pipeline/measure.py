@@ -33,10 +33,9 @@ from caustic_fit.photo.ridges import RidgeOptions, Ridges, extract_ridges, wall_
 from caustic_fit.photo.uncalibrated import coaxial_floor
 from caustic_fit.pipeline.settings import Settings
 
-__all__ = ["OUTLINE_HARMONIC_PX", "Measurement", "measure", "on_visible_floor",
-           "outline_turn_sigma", "photo_ridges", "px_per_unit", "similarity_map",
-           "ellipse_mean_radius",
-           "visible_disc"]
+__all__ = ["OUTLINE_HARMONIC_PX", "Measurement", "ellipse_mean_radius", "measure",
+           "on_visible_floor", "outline_turn_sigma", "photo_ridges", "px_per_unit",
+           "similarity_map", "visible_disc"]
 
 
 def px_per_unit(pmap: PlaneMap) -> float:
